@@ -1,0 +1,162 @@
+"""Recorded gestures: JSON Lines, one tool sample per line (specified in PROTOCOL.md, "Gesture files").
+
+Line 1 is the header ``{"format": "lacero-gesture", "version": 1, "tool": {"kind": "scalpel",
+"blade_length": L}}``. Every further line is a sample ``{"t": s, "p": [x, y, z], "q": [x, y, z, w],
+"active": true}`` in mesh units (metres), right-handed, quaternion in x, y, z, w order. A sample may name its
+tool (``"tool": "scalpel"``); unknown fields are ignored; a non-unit quaternion is normalised.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+FORMAT = "lacero-gesture"
+VERSION = 1
+TOOL_KINDS = ("scalpel", "grabber", "probe")
+
+
+class GestureError(ValueError):
+    """A gesture file is malformed; the message names the file, the line and what is wrong."""
+
+
+@dataclass(frozen=True)
+class ToolSpec:
+    kind: str
+    blade_length: float | None = None
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class GestureSample:
+    t: float
+    p: tuple[float, float, float]
+    q: tuple[float, float, float, float]  # unit quaternion, x, y, z, w
+    active: bool
+    tool: str
+
+
+@dataclass(frozen=True)
+class Gesture:
+    tool: ToolSpec
+    samples: tuple[GestureSample, ...]
+
+
+def _finite_vector(value, n: int, what: str, where: str) -> tuple[float, ...]:
+    if not isinstance(value, list) or len(value) != n:
+        raise GestureError(f"{where}: {what} must be a list of {n} numbers, got {json.dumps(value)}")
+    out = []
+    for v in value:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise GestureError(f"{where}: {what} must hold numbers, got {json.dumps(value)}")
+        if not math.isfinite(v):
+            raise GestureError(f"{where}: {what} holds NaN or infinity")
+        out.append(float(v))
+    return tuple(out)
+
+
+def _parse_json(text: str, where: str):
+    try:
+        # NaN and Infinity are not JSON; reject them here instead of letting them through as floats
+        return json.loads(text, parse_constant=lambda c: (_ for _ in ()).throw(
+            GestureError(f"{where}: {c} is not a valid number")))
+    except json.JSONDecodeError as exc:
+        raise GestureError(f"{where}: not valid JSON ({exc.msg} at column {exc.colno})") from None
+
+
+def parse_header(obj, where: str) -> ToolSpec:
+    if not isinstance(obj, dict):
+        raise GestureError(f"{where}: the header must be a JSON object")
+    if obj.get("format") != FORMAT:
+        raise GestureError(f"{where}: header 'format' must be {FORMAT!r}, got {obj.get('format')!r}")
+    if obj.get("version") != VERSION:
+        raise GestureError(f"{where}: unsupported gesture version {obj.get('version')!r} (this reader knows 1)")
+    tool = obj.get("tool")
+    if not isinstance(tool, dict):
+        raise GestureError(f"{where}: header 'tool' must be an object like {{\"kind\": \"scalpel\", ...}}")
+    kind = tool.get("kind")
+    if kind not in TOOL_KINDS:
+        raise GestureError(f"{where}: tool kind must be one of {', '.join(TOOL_KINDS)}, got {kind!r}")
+    blade = tool.get("blade_length")
+    if kind == "scalpel":
+        if isinstance(blade, bool) or not isinstance(blade, (int, float)) or not math.isfinite(blade) \
+                or blade <= 0:
+            raise GestureError(f"{where}: scalpel blade_length must be a positive number of metres, "
+                               f"got {json.dumps(blade)}")
+        blade = float(blade)
+    extra = {k: v for k, v in tool.items() if k not in ("kind", "blade_length")}
+    return ToolSpec(kind=kind, blade_length=blade, extra=extra)
+
+
+def parse_sample(obj, where: str, default_tool: str, previous_t: float | None) -> GestureSample:
+    if not isinstance(obj, dict):
+        raise GestureError(f"{where}: a sample must be a JSON object")
+    for key in ("t", "p", "q"):
+        if key not in obj:
+            raise GestureError(f"{where}: sample is missing {key!r}")
+    t = obj["t"]
+    if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t):
+        raise GestureError(f"{where}: 't' must be a finite number of seconds, got {json.dumps(t)}")
+    if previous_t is not None and t < previous_t:
+        raise GestureError(f"{where}: time goes backwards ({t} after {previous_t})")
+    p = _finite_vector(obj["p"], 3, "'p'", where)
+    q = _finite_vector(obj["q"], 4, "'q'", where)
+    norm = math.sqrt(sum(c * c for c in q))
+    if norm < 1e-12:
+        raise GestureError(f"{where}: 'q' is a zero quaternion")
+    q = tuple(c / norm for c in q)
+    active = obj.get("active", True)
+    if not isinstance(active, bool):
+        raise GestureError(f"{where}: 'active' must be true or false, got {json.dumps(active)}")
+    tool = obj.get("tool", default_tool)
+    if tool not in TOOL_KINDS:
+        raise GestureError(f"{where}: tool must be one of {', '.join(TOOL_KINDS)}, got {tool!r}")
+    return GestureSample(t=float(t), p=p, q=q, active=active, tool=tool)
+
+
+def loads(text: str, name: str = "<gesture>") -> Gesture:
+    """Parse a gesture from its text. Raises GestureError naming ``name`` and the line."""
+    header = None
+    samples: list[GestureSample] = []
+    last_t = None
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        if not line.strip():
+            continue
+        where = f"{name}:{lineno}"
+        obj = _parse_json(line, where)
+        if header is None:
+            header = parse_header(obj, where)
+            continue
+        s = parse_sample(obj, where, header.kind, last_t)
+        last_t = s.t
+        samples.append(s)
+    if header is None:
+        raise GestureError(f"{name}:1: empty gesture file (expected a header line)")
+    return Gesture(tool=header, samples=tuple(samples))
+
+
+def load(path: str | Path) -> Gesture:
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise GestureError(f"{path}: cannot read gesture file ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise GestureError(f"{path}: gesture file is not UTF-8 text") from None
+    return loads(text, str(path))
+
+
+def dumps(gesture: Gesture) -> str:
+    tool = {"kind": gesture.tool.kind, **gesture.tool.extra}
+    if gesture.tool.blade_length is not None:
+        tool["blade_length"] = gesture.tool.blade_length
+    lines = [json.dumps({"format": FORMAT, "version": VERSION, "tool": tool})]
+    for s in gesture.samples:
+        obj = {"t": round(s.t, 6), "p": [round(c, 7) for c in s.p], "q": [round(c, 7) for c in s.q],
+               "active": s.active}
+        if s.tool != gesture.tool.kind:
+            obj["tool"] = s.tool
+        lines.append(json.dumps(obj))
+    return "\n".join(lines) + "\n"

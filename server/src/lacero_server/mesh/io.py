@@ -1,0 +1,201 @@
+"""Mesh files in and out: the only server module that imports trimesh.
+
+Files split vertices at UV seams, normal creases, or (STL) at every corner. On load, vertices are welded by
+exact position for topology, so a seam is not a tear, and the attributes the file had per vertex (normals,
+UVs, colours) become per-corner attributes of the :class:`TissueMesh`. On save, vertices are split again
+wherever their corners' attributes differ: the input's splits come back where they were, and the tear's own
+splits are added.
+
+A file with a scene graph (glb, gltf) is flattened into the scene's world frame (its rest pose, as trimesh
+flattens it); a per-corner ``part`` attribute remembers which node each face came from, so the output is
+written back in each node's own frame and the scene's structure.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from .tissue import TissueMesh
+
+PART = "part"
+
+
+class MeshError(ValueError):
+    """A mesh file cannot be used; the message names the file and what is wrong."""
+
+
+@dataclass
+class LoadedMesh:
+    mesh: TissueMesh
+    path: Path
+    scene: trimesh.Scene | None = None
+    parts: list = field(default_factory=list)  # [(node name, geometry name, 4x4 transform, source mesh)]
+
+
+def _corner_attributes(tm: trimesh.Trimesh) -> dict:
+    attrs = {}
+    faces = tm.faces
+    if "vertex_normals" in tm._cache:  # the file carried normals (trimesh would otherwise compute them)
+        attrs["normal"] = np.asarray(tm.vertex_normals, np.float64)[faces]
+    visual = tm.visual
+    if isinstance(visual, trimesh.visual.TextureVisuals) and visual.uv is not None and len(visual.uv) == len(
+            tm.vertices):
+        attrs["uv"] = np.asarray(visual.uv, np.float64)[faces]
+    elif getattr(visual, "kind", None) == "vertex":
+        attrs["color"] = np.asarray(visual.vertex_colors, np.float64)[faces]
+    return attrs
+
+
+def weld(vertex_pos: np.ndarray, face_vert: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Merge vertices with exactly equal positions. Returns (welded positions, faces into them)."""
+    uniq, inverse = np.unique(np.ascontiguousarray(vertex_pos), axis=0, return_inverse=True)
+    return uniq, inverse.reshape(-1)[face_vert]
+
+
+def load_mesh(path: str | Path) -> LoadedMesh:
+    """Read any mesh file trimesh reads (obj, ply, stl, off, glb, ...) as a welded TissueMesh."""
+    path = Path(path)
+    if not path.is_file():
+        raise MeshError(f"{path}: no such mesh file")
+    try:
+        loaded = trimesh.load(str(path), process=False)
+    except Exception as exc:  # trimesh raises many kinds for unreadable input
+        raise MeshError(f"{path}: cannot read mesh ({type(exc).__name__}: {exc})") from None
+    scene = None
+    parts = []
+    if isinstance(loaded, trimesh.Scene):
+        scene = loaded
+        pieces = []
+        for node in scene.graph.nodes_geometry:
+            transform, gname = scene.graph[node]
+            geom = scene.geometry.get(gname)
+            if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
+                continue
+            pieces.append((node, gname, np.asarray(transform, np.float64), geom))
+        if not pieces:
+            raise MeshError(f"{path}: the scene holds no triangle mesh")
+        parts = pieces
+        meshes = pieces
+    elif isinstance(loaded, trimesh.Trimesh):
+        meshes = [(None, None, np.eye(4), loaded)]
+    else:
+        raise MeshError(f"{path}: holds no triangle mesh (got {type(loaded).__name__})")
+
+    all_pos, all_faces, all_attrs = [], [], []
+    offset = 0
+    for i, (_, _, transform, tm) in enumerate(meshes):
+        pos = trimesh.transform_points(np.asarray(tm.vertices, np.float64), transform)
+        attrs = _corner_attributes(tm)
+        if "normal" in attrs:
+            rot = transform[:3, :3]
+            n = attrs["normal"] @ np.linalg.inv(rot)  # normals transform by the inverse transpose
+            attrs["normal"] = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-300)
+        if scene is not None:
+            attrs[PART] = np.full(tm.faces.shape + (1,), float(i))
+        all_pos.append(pos)
+        all_faces.append(np.asarray(tm.faces, np.int64) + offset)
+        all_attrs.append(attrs)
+        offset += len(pos)
+    pos = np.concatenate(all_pos)
+    faces = np.concatenate(all_faces)
+    if len(faces) == 0 or len(pos) == 0:
+        raise MeshError(f"{path}: the mesh is empty")
+    if not np.isfinite(pos).all():
+        raise MeshError(f"{path}: vertex positions contain NaN or infinity")
+    names = set(all_attrs[0])
+    for a in all_attrs[1:]:
+        names &= set(a)
+    corner = {name: np.concatenate([a[name] for a in all_attrs]) for name in names}
+    wpos, wfaces = weld(pos, faces)
+    degenerate = (wfaces[:, 0] == wfaces[:, 1]) | (wfaces[:, 1] == wfaces[:, 2]) | (wfaces[:, 0] == wfaces[:, 2])
+    if degenerate.all():
+        raise MeshError(f"{path}: every face is degenerate")
+    if degenerate.any():
+        wfaces = wfaces[~degenerate]
+        corner = {k: v[~degenerate] for k, v in corner.items()}
+    ext = (wpos.max(axis=0) - wpos.min(axis=0)).max()
+    if not ext > 0:
+        raise MeshError(f"{path}: the mesh has zero size")
+    return LoadedMesh(TissueMesh(wpos, wfaces, corner), path, scene, parts)
+
+
+def _unweld(vertex_pos, face_vert, corner: dict):
+    """Split welded vertices wherever their corners' attributes differ. Returns (pos, faces, attrs)."""
+    names = sorted(corner)
+    cols = [face_vert.reshape(-1, 1).astype(np.float64)]
+    for n in names:
+        cols.append(corner[n].reshape(len(face_vert) * 3, -1).astype(np.float64))
+    key = np.concatenate(cols, axis=1)
+    uniq, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    pos = vertex_pos[uniq[:, 0].astype(np.int64)]
+    attrs = {}
+    for n in names:
+        flat = corner[n].reshape(len(face_vert) * 3, -1)
+        attrs[n] = flat[first]
+    return pos, inverse.reshape(-1, 3), attrs
+
+
+def _to_trimesh(pos, faces, attrs, like: trimesh.Trimesh | None):
+    kwargs = {}
+    if "normal" in attrs:
+        kwargs["vertex_normals"] = attrs["normal"]
+    visual = None
+    if "uv" in attrs:
+        material = getattr(getattr(like, "visual", None), "material", None) if like is not None else None
+        visual = trimesh.visual.TextureVisuals(uv=attrs["uv"], material=material)
+    elif "color" in attrs:
+        visual = trimesh.visual.ColorVisuals(vertex_colors=np.clip(attrs["color"], 0, 255).astype(np.uint8))
+    return trimesh.Trimesh(pos, faces, visual=visual, process=False, **kwargs)
+
+
+def save_mesh(loaded: LoadedMesh, mesh: TissueMesh, out: str | Path) -> None:
+    """Write ``mesh`` (torn from ``loaded``) to ``out`` in the format of its suffix, atomically: either the
+    whole file appears or nothing does."""
+    out = Path(out)
+    vpos, fvert, corner, _ = mesh.compact()
+    if loaded.scene is None:
+        pos, faces, attrs = _unweld(vpos, fvert, corner)
+        data = _to_trimesh(pos, faces, attrs, None).export(file_type=out.suffix.lstrip(".").lower())
+    else:
+        scene = loaded.scene.copy()
+        part = corner.pop(PART)[:, 0, 0].round().astype(np.int64)
+        for i, (node, gname, transform, src) in enumerate(loaded.parts):
+            sel = part == i
+            if not sel.any():
+                scene.delete_geometry(gname)
+                continue
+            pos, faces, attrs = _unweld(vpos, fvert[sel], {k: v[sel] for k, v in corner.items()})
+            local = trimesh.transform_points(pos, np.linalg.inv(transform))
+            if "normal" in attrs:
+                n = attrs["normal"] @ transform[:3, :3]
+                attrs["normal"] = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-300)
+            scene.geometry[gname] = _to_trimesh(local, faces, attrs, src)
+        data = scene.export(file_type=out.suffix.lstrip(".").lower())
+    if isinstance(data, str):
+        data = data.encode("utf-8")
+    write_atomic(out, data)
+
+
+def write_atomic(out: Path, data: bytes) -> None:
+    out = Path(out)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", dir=str(out.parent) if str(out.parent) else ".")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, out)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_mesh_arrays(mesh: TissueMesh, out: str | Path) -> None:
+    """Write a mesh that was not loaded from a file (such as the default tissue)."""
+    save_mesh(LoadedMesh(mesh, Path(out)), mesh, out)

@@ -1,0 +1,211 @@
+"""Tissue mesh state: a welded triangle mesh as struct-of-arrays with spare capacity.
+
+Topology is welded (one vertex per position), so UV seams and normal creases are not tears. Attributes that a
+file splits vertices for (normals, UVs, skin weights, colours) live per face corner: ``corner_attr[name]`` has
+shape (face_capacity, 3, k). Faces have an alive mask and a free list; vertices are never freed (a vertex that
+no face references is simply not drawn). The state changes only by :meth:`TissueMesh.apply` of a
+:class:`~lacero_protocol.change.ChangeRecord`, which also interpolates every corner attribute of new faces
+with the record's barycentric coordinates. Every change bumps ``version``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lacero_protocol.change import ChangeRecord, apply_topology
+
+#: corner attributes interpolated and then renormalised to unit length
+UNIT_ATTRIBUTES = frozenset({"normal"})
+#: skin influences: joint indices and weights, 4 per corner, merged by joint and kept to the 4 largest
+SKIN_JOINTS = "joints"
+SKIN_WEIGHTS = "weights"
+
+
+class TissueMesh:
+    """A welded triangle mesh with per-corner attributes.
+
+    Attributes:
+        vertex_pos: float64 (vertex_capacity, 3); rows ``[0, vertex_count)`` are in use.
+        face_vert: int32 (face_capacity, 3); rows with ``face_alive`` set are faces.
+        face_alive: bool (face_capacity,).
+        corner_attr: dict name -> float array (face_capacity, 3, k).
+        version: topology version, bumped by every change.
+    """
+
+    def __init__(self, vertex_pos, face_vert, corner_attr=None, spare: float = 1.0):
+        vertex_pos = np.asarray(vertex_pos, np.float64)
+        face_vert = np.asarray(face_vert)
+        if vertex_pos.ndim != 2 or vertex_pos.shape[1] != 3 or len(vertex_pos) == 0:
+            raise ValueError(f"vertex_pos must have shape (n, 3) with n > 0, got {vertex_pos.shape}")
+        if face_vert.ndim != 2 or face_vert.shape[1] != 3 or len(face_vert) == 0:
+            raise ValueError(f"face_vert must have shape (m, 3) with m > 0, got {face_vert.shape}")
+        if not np.isfinite(vertex_pos).all():
+            raise ValueError("vertex_pos contains NaN or infinity")
+        if face_vert.min() < 0 or face_vert.max() >= len(vertex_pos):
+            raise ValueError("face_vert refers to a vertex that does not exist")
+        nv, nf = len(vertex_pos), len(face_vert)
+        vcap = max(16, int(nv * (1.0 + spare)))
+        fcap = max(16, int(nf * (1.0 + spare)))
+        self.vertex_pos = np.zeros((vcap, 3))
+        self.vertex_pos[:nv] = vertex_pos
+        self.vertex_count = nv
+        self.face_vert = np.zeros((fcap, 3), np.int32)
+        self.face_vert[:nf] = face_vert
+        self.face_alive = np.zeros(fcap, np.bool_)
+        self.face_alive[:nf] = True
+        self.face_high = nf  # slots [face_high, capacity) have never been used
+        self._free_faces: list[int] = []
+        self.corner_attr: dict[str, np.ndarray] = {}
+        for name, values in (corner_attr or {}).items():
+            values = np.asarray(values)
+            if values.ndim == 2:
+                values = values[:, :, None]
+            if values.shape[:2] != (nf, 3):
+                raise ValueError(f"corner attribute {name!r} must have shape ({nf}, 3, k), got {values.shape}")
+            arr = np.zeros((fcap,) + values.shape[1:], values.dtype)
+            arr[:nf] = values
+            self.corner_attr[name] = arr
+        self.version = 0
+
+    # -- capacity ------------------------------------------------------------------------------------------
+
+    @property
+    def vertex_capacity(self) -> int:
+        return self.vertex_pos.shape[0]
+
+    @property
+    def face_capacity(self) -> int:
+        return self.face_vert.shape[0]
+
+    @property
+    def face_count(self) -> int:
+        return int(self.face_alive[: self.face_high].sum())
+
+    def _grow_vertices(self, needed: int) -> None:
+        cap = max(needed, 2 * self.vertex_capacity)
+        grown = np.zeros((cap, 3))
+        grown[: self.vertex_capacity] = self.vertex_pos
+        self.vertex_pos = grown
+
+    def _grow_faces(self, needed: int) -> None:
+        cap = max(needed, 2 * self.face_capacity)
+        old = self.face_capacity
+        fv = np.zeros((cap, 3), np.int32)
+        fv[:old] = self.face_vert
+        fa = np.zeros(cap, np.bool_)
+        fa[:old] = self.face_alive
+        self.face_vert, self.face_alive = fv, fa
+        for name, arr in self.corner_attr.items():
+            g = np.zeros((cap,) + arr.shape[1:], arr.dtype)
+            g[:old] = arr
+            self.corner_attr[name] = g
+
+    # -- slots ---------------------------------------------------------------------------------------------
+
+    def reserve_vertices(self, n: int) -> np.ndarray:
+        """Slots for ``n`` new vertices (appended; vertices are never freed)."""
+        ids = np.arange(self.vertex_count, self.vertex_count + n, dtype=np.int32)
+        return ids
+
+    def reserve_faces(self, n: int, freed: np.ndarray) -> np.ndarray:
+        """Slots for ``n`` new faces: first the slots ``freed`` by the same change, then old free slots, then
+        fresh ones at the end."""
+        take = [int(f) for f in freed[:n]]
+        k = n - len(take)
+        if k > 0 and self._free_faces:
+            m = min(k, len(self._free_faces))
+            take.extend(self._free_faces[-m:])  # the free list is kept in descending order
+        k = n - len(take)
+        take.extend(range(self.face_high, self.face_high + k))
+        return np.asarray(take, np.int32)
+
+    # -- change --------------------------------------------------------------------------------------------
+
+    def apply(self, record: ChangeRecord) -> None:
+        """Apply a change record: the only way the mesh changes."""
+        nv = record.vertex_capacity_needed()
+        nf = record.face_capacity_needed()
+        if nv > self.vertex_capacity:
+            self._grow_vertices(nv)
+        if nf > self.face_capacity:
+            self._grow_faces(nf)
+        # Attributes of written faces come from their roots as they were before the change.
+        new_attr = {}
+        if len(record.face_ids) and self.corner_attr:
+            new_attr = interpolate_corner_attributes(self.corner_attr, record.face_root, record.face_bary)
+        apply_topology(record, self.vertex_pos, self.face_vert, self.face_alive)
+        for name, values in new_attr.items():
+            self.corner_attr[name][record.face_ids] = values
+        self.vertex_count = max(self.vertex_count, nv)
+        # free-list bookkeeping: removed slots not rewritten become free; written slots leave the free list
+        written = set(record.face_ids.tolist())
+        free = set(self._free_faces)
+        free.update(int(f) for f in record.face_removed if int(f) not in written)
+        free.difference_update(written)
+        self.face_high = max(self.face_high, nf)
+        self._free_faces = sorted(free, reverse=True)
+        self.version = record.version
+
+    # -- views ---------------------------------------------------------------------------------------------
+
+    def alive_faces(self) -> np.ndarray:
+        return np.flatnonzero(self.face_alive[: self.face_high]).astype(np.int32)
+
+    def compact(self):
+        """Positions, faces and corner attributes of the live mesh, with vertices renumbered densely.
+
+        Returns ``(vertex_pos (n, 3), face_vert (m, 3), corner_attr {name: (m, 3, k)}, vertex_index (n,))``
+        where ``vertex_index`` maps each compact vertex to its slot.
+        """
+        faces = self.alive_faces()
+        fv = self.face_vert[faces]
+        used, inverse = np.unique(fv.ravel(), return_inverse=True)
+        return (self.vertex_pos[used].copy(), inverse.reshape(-1, 3).astype(np.int64),
+                {k: v[faces].copy() for k, v in self.corner_attr.items()}, used)
+
+    def extent(self) -> float:
+        p = self.vertex_pos[: self.vertex_count]
+        return float((p.max(axis=0) - p.min(axis=0)).max())
+
+
+def interpolate_corner_attributes(corner_attr: dict, face_root: np.ndarray, face_bary: np.ndarray) -> dict:
+    """Corner attributes of faces cut from ``face_root`` with corner coordinates ``face_bary`` (m, 3, 3)."""
+    out = {}
+    for name, arr in corner_attr.items():
+        if name in (SKIN_JOINTS, SKIN_WEIGHTS):
+            continue
+        src = arr[face_root].astype(np.float64)  # (m, 3 root corners, k)
+        val = np.einsum("mcr,mrk->mck", face_bary, src)
+        if name in UNIT_ATTRIBUTES:
+            norm = np.linalg.norm(val, axis=-1, keepdims=True)
+            val = np.divide(val, norm, out=np.zeros_like(val), where=norm > 0)
+        out[name] = val.astype(arr.dtype)
+    if SKIN_JOINTS in corner_attr and SKIN_WEIGHTS in corner_attr:
+        out[SKIN_JOINTS], out[SKIN_WEIGHTS] = _interpolate_skin(
+            corner_attr[SKIN_JOINTS][face_root], corner_attr[SKIN_WEIGHTS][face_root], face_bary)
+    return out
+
+
+def _interpolate_skin(joints, weights, bary):
+    """Blend skin influences of the 3 root corners, merge equal joints, keep the 4 largest, renormalise.
+
+    joints, weights: (m, 3, 4); bary: (m, 3, 3). Returns joints (m, 3, 4) and weights (m, 3, 4).
+    """
+    m = len(bary)
+    # (m, corner, root corner, influence) candidate weights
+    cand_w = bary[:, :, :, None] * weights[:, None, :, :].astype(np.float64)
+    cand_j = np.broadcast_to(joints[:, None, :, :], cand_w.shape)
+    cand_w = cand_w.reshape(m, 3, 12)
+    cand_j = cand_j.reshape(m, 3, 12).astype(np.int64)
+    # merge equal joints: sum weights of equal joint ids
+    same = cand_j[:, :, :, None] == cand_j[:, :, None, :]
+    merged = (same * cand_w[:, :, None, :]).sum(axis=-1)
+    first = np.argmax(same, axis=-1) == np.arange(12)  # keep the first occurrence of each joint
+    merged = np.where(first, merged, -1.0)
+    order = np.argsort(-merged, axis=-1, kind="stable")[:, :, :4]
+    top_w = np.take_along_axis(merged, order, axis=-1).clip(min=0.0)
+    top_j = np.take_along_axis(cand_j, order, axis=-1)
+    total = top_w.sum(axis=-1, keepdims=True)
+    top_w = np.divide(top_w, total, out=np.zeros_like(top_w), where=total > 0)
+    top_j = np.where(top_w > 0, top_j, 0)
+    return top_j.astype(joints.dtype), top_w.astype(weights.dtype)

@@ -1,0 +1,155 @@
+"""A hashed uniform grid of face bounding boxes, so a tear step only looks at faces near the blade.
+
+Each face is entered in every cell its bounding box overlaps. Cells hash into a fixed table of buckets with
+chained entries in flat arrays, so a query costs in proportion to the cells it covers and the faces in them,
+not to the mesh. Faces that die stay in their chains until the next rebuild and are filtered out at query
+time (alive mask and an exact box test); new faces are appended between steps. When the entry pool is full
+the grid rebuilds itself from the alive faces.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+_P1 = np.int64(73856093)
+_P2 = np.int64(19349663)
+_P3 = np.int64(83492791)
+
+
+@njit(cache=True, nogil=True)
+def _bucket(i, j, k, nbuckets):
+    h = (i * 73856093) ^ (j * 19349663) ^ (k * 83492791)
+    return h % nbuckets
+
+
+@njit(cache=True, nogil=True)
+def grid_insert(vertex_pos, face_vert, faces, origin, inv_cell, head, entry_face, entry_next, nentries):
+    """Enter ``faces`` into the grid. Returns the new entry count, or -1 if the entry pool is full."""
+    nb = head.shape[0]
+    n = nentries
+    for q in range(faces.shape[0]):
+        f = faces[q]
+        lo0 = hi0 = vertex_pos[face_vert[f, 0], 0]
+        lo1 = hi1 = vertex_pos[face_vert[f, 0], 1]
+        lo2 = hi2 = vertex_pos[face_vert[f, 0], 2]
+        for c in range(1, 3):
+            v = face_vert[f, c]
+            lo0 = min(lo0, vertex_pos[v, 0])
+            hi0 = max(hi0, vertex_pos[v, 0])
+            lo1 = min(lo1, vertex_pos[v, 1])
+            hi1 = max(hi1, vertex_pos[v, 1])
+            lo2 = min(lo2, vertex_pos[v, 2])
+            hi2 = max(hi2, vertex_pos[v, 2])
+        i0 = np.int64(np.floor((lo0 - origin[0]) * inv_cell))
+        i1 = np.int64(np.floor((hi0 - origin[0]) * inv_cell))
+        j0 = np.int64(np.floor((lo1 - origin[1]) * inv_cell))
+        j1 = np.int64(np.floor((hi1 - origin[1]) * inv_cell))
+        k0 = np.int64(np.floor((lo2 - origin[2]) * inv_cell))
+        k1 = np.int64(np.floor((hi2 - origin[2]) * inv_cell))
+        for i in range(i0, i1 + 1):
+            for j in range(j0, j1 + 1):
+                for k in range(k0, k1 + 1):
+                    if n >= entry_face.shape[0]:
+                        return -1
+                    b = _bucket(i, j, k, nb)
+                    entry_face[n] = f
+                    entry_next[n] = head[b]
+                    head[b] = n
+                    n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def grid_query(vertex_pos, face_vert, face_alive, lo, hi, origin, inv_cell, head, entry_face, entry_next,
+               stamp, stamp_value, out):
+    """Alive faces whose bounding box meets the box [lo, hi]. Returns how many were written to ``out``
+    (-1 if ``out`` is too small). ``stamp`` (one int per face slot) marks faces already seen in this query.
+    """
+    nb = head.shape[0]
+    i0 = np.int64(np.floor((lo[0] - origin[0]) * inv_cell))
+    i1 = np.int64(np.floor((hi[0] - origin[0]) * inv_cell))
+    j0 = np.int64(np.floor((lo[1] - origin[1]) * inv_cell))
+    j1 = np.int64(np.floor((hi[1] - origin[1]) * inv_cell))
+    k0 = np.int64(np.floor((lo[2] - origin[2]) * inv_cell))
+    k1 = np.int64(np.floor((hi[2] - origin[2]) * inv_cell))
+    n = 0
+    for i in range(i0, i1 + 1):
+        for j in range(j0, j1 + 1):
+            for k in range(k0, k1 + 1):
+                e = head[_bucket(i, j, k, nb)]
+                while e >= 0:
+                    f = entry_face[e]
+                    e = entry_next[e]
+                    if stamp[f] == stamp_value or not face_alive[f]:
+                        continue
+                    stamp[f] = stamp_value
+                    inside = True
+                    for a in range(3):
+                        flo = min(vertex_pos[face_vert[f, 0], a],
+                                  min(vertex_pos[face_vert[f, 1], a], vertex_pos[face_vert[f, 2], a]))
+                        fhi = max(vertex_pos[face_vert[f, 0], a],
+                                  max(vertex_pos[face_vert[f, 1], a], vertex_pos[face_vert[f, 2], a]))
+                        if fhi < lo[a] or flo > hi[a]:
+                            inside = False
+                            break
+                    if not inside:
+                        continue
+                    if n >= out.shape[0]:
+                        return -1
+                    out[n] = f
+                    n += 1
+    return n
+
+
+class FaceGrid:
+    """Spatial index of a mesh's faces. The caller keeps it current with :meth:`insert` after each change."""
+
+    def __init__(self, vertex_pos, face_vert, face_alive, cell: float):
+        if not cell > 0.0:
+            raise ValueError(f"cell must be positive, got {cell!r}")
+        self.cell = float(cell)
+        self.inv_cell = 1.0 / self.cell
+        self.origin = np.zeros(3)
+        self._stamp_value = 0
+        self.rebuild(vertex_pos, face_vert, face_alive)
+
+    def rebuild(self, vertex_pos, face_vert, face_alive) -> None:
+        faces = np.flatnonzero(face_alive).astype(np.int32)
+        nbuckets = max(1024, 1 << int(np.ceil(np.log2(max(2 * len(faces), 2)))))
+        self.head = np.full(nbuckets, -1, np.int64)
+        cap = max(4096, 16 * len(faces))
+        self.entry_face = np.empty(cap, np.int32)
+        self.entry_next = np.empty(cap, np.int64)
+        self.nentries = 0
+        self.stamp = np.zeros(face_vert.shape[0], np.int64)
+        self._stamp_value = 0
+        n = grid_insert(vertex_pos, face_vert, faces, self.origin, self.inv_cell, self.head,
+                        self.entry_face, self.entry_next, 0)
+        if n < 0:  # very large faces relative to the cell: grow the pool and try once more
+            self.entry_face = np.empty(cap * 8, np.int32)
+            self.entry_next = np.empty(cap * 8, np.int64)
+            self.head[:] = -1
+            n = grid_insert(vertex_pos, face_vert, faces, self.origin, self.inv_cell, self.head,
+                            self.entry_face, self.entry_next, 0)
+            if n < 0:
+                raise ValueError("mesh faces are too large for the grid cell; choose a larger cell")
+        self.nentries = n
+
+    def insert(self, vertex_pos, face_vert, face_alive, faces) -> None:
+        if len(self.stamp) < face_vert.shape[0]:
+            grown = np.zeros(face_vert.shape[0], np.int64)
+            grown[: len(self.stamp)] = self.stamp
+            self.stamp = grown
+        n = grid_insert(vertex_pos, face_vert, faces, self.origin, self.inv_cell, self.head,
+                        self.entry_face, self.entry_next, self.nentries)
+        if n < 0:
+            self.rebuild(vertex_pos, face_vert, face_alive)
+        else:
+            self.nentries = n
+
+    def query(self, vertex_pos, face_vert, face_alive, lo, hi, out) -> int:
+        """Write the alive faces whose bounding box meets [lo, hi] into ``out``; return their count."""
+        self._stamp_value += 1
+        return grid_query(vertex_pos, face_vert, face_alive, lo, hi, self.origin, self.inv_cell, self.head,
+                          self.entry_face, self.entry_next, self.stamp, self._stamp_value, out)

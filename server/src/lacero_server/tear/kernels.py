@@ -1,0 +1,875 @@
+"""Numba kernels of one tear step.
+
+A tear step is a list of *cut pieces*. A piece is a plane ``n . x = d`` (``n`` unit length) bounded by a
+convex region given as half-spaces ``c . x <= e`` (``c`` unit length). A width-0 tear has one piece: the
+plane swept by the blade between two samples, bounded by the swept quad. A destructive tear of width ``w``
+has the two faces of the gap's slab and its end caps as pieces, plus the boxes whose inside is removed.
+
+The step works on a *local mesh*: a copy of the candidate faces (those whose bounding box meets the step's
+region). Pieces are applied one after the other, each with the same elementary, always-valid operations:
+
+1. signed distances ``s = n . x - d`` of the local vertices, snapped to 0 within a tolerance, also where an
+   edge crossing would fall within a tolerance of a vertex (no slivers);
+2. one crossing point per undirected local edge whose ends have strictly opposite signs and whose crossing
+   lies inside the region (shared by both faces of the edge: no T-junction);
+3. per face, the chord where the plane meets it, clipped by the region: its ends are vertices on the plane,
+   edge crossings, or points inside the face where the region ends (the blade's first or last position);
+4. edge crossings split their edge (both faces), inner points split their face into three (or snap to a
+   nearby vertex or edge of the sub-face they fall in); then every chord is made a chain of mesh edges,
+   walking across faces when a chord is not an edge yet, and the chain's edges are marked cut.
+
+Width 0 then splits every vertex on a cut edge into one copy per fan of faces that the cut separates:
+interior points of the tear get one vertex per side, its end points stay single (a slit closed at its
+ends), and an existing tear's boundary separates fans by itself, so restarting on or crossing a tear needs no
+special case. Width > 0 removes the faces whose centroid lies inside a box instead.
+
+Every new face keeps the face of the input it came from (its *root*) and the barycentric coordinates of its
+corners with respect to that root's corners, so all per-corner attributes are interpolated afterwards with
+the same coordinates as the positions.
+
+Kernels take arrays and scalars only, allocate once per call, never raise, and return counts (negative on a
+full buffer, so the caller can grow it and call again).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+# Status codes returned by plan_step in counts[STATUS].
+OK = 0
+FULL_FACES = -1
+FULL_VERTICES = -2
+FULL_CUTS = -3
+
+# Indices into the counts array returned by plan_step.
+N_NEW_VERTICES = 0
+N_FACES_OUT = 1
+N_REMOVED = 2
+N_LIPS = 3
+N_DEFECTS = 4
+STATUS = 5
+N_COUNTS = 6
+
+_MAX_WALK = 64
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Small geometry helpers.
+
+
+@njit(cache=True, nogil=True)
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+@njit(cache=True, nogil=True)
+def _snap_dist(length, snap_base, snap_rel, snap_cap):
+    """Snap distance for a feature of the given local length."""
+    d = snap_rel * length
+    if d < snap_base:
+        d = snap_base
+    if d > snap_cap:
+        d = snap_cap
+    return d
+
+
+@njit(cache=True, nogil=True)
+def _barycentric(p, a, b, c, out):
+    """Barycentric coordinates of p projected on triangle abc; returns False if the triangle is degenerate."""
+    v0x = b[0] - a[0]
+    v0y = b[1] - a[1]
+    v0z = b[2] - a[2]
+    v1x = c[0] - a[0]
+    v1y = c[1] - a[1]
+    v1z = c[2] - a[2]
+    v2x = p[0] - a[0]
+    v2y = p[1] - a[1]
+    v2z = p[2] - a[2]
+    d00 = v0x * v0x + v0y * v0y + v0z * v0z
+    d01 = v0x * v1x + v0y * v1y + v0z * v1z
+    d11 = v1x * v1x + v1y * v1y + v1z * v1z
+    d20 = v2x * v0x + v2y * v0y + v2z * v0z
+    d21 = v2x * v1x + v2y * v1y + v2z * v1z
+    den = d00 * d11 - d01 * d01
+    if den <= 1e-300:
+        return False
+    v = (d11 * d20 - d01 * d21) / den
+    w = (d00 * d21 - d01 * d20) / den
+    out[0] = 1.0 - v - w
+    out[1] = v
+    out[2] = w
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _point_segment_dist(p, a, b):
+    ab0 = b[0] - a[0]
+    ab1 = b[1] - a[1]
+    ab2 = b[2] - a[2]
+    den = ab0 * ab0 + ab1 * ab1 + ab2 * ab2
+    t = 0.0
+    if den > 0.0:
+        t = ((p[0] - a[0]) * ab0 + (p[1] - a[1]) * ab1 + (p[2] - a[2]) * ab2) / den
+        if t < 0.0:
+            t = 0.0
+        elif t > 1.0:
+            t = 1.0
+    q0 = a[0] + t * ab0 - p[0]
+    q1 = a[1] + t * ab1 - p[1]
+    q2 = a[2] + t * ab2 - p[2]
+    return np.sqrt(q0 * q0 + q1 * q1 + q2 * q2), t
+
+
+@njit(cache=True, nogil=True)
+def _dist(a, b):
+    x = a[0] - b[0]
+    y = a[1] - b[1]
+    z = a[2] - b[2]
+    return np.sqrt(x * x + y * y + z * z)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The local mesh: elementary operations. State lives in arrays; cnt[0] = vertex count, cnt[1] = face count.
+
+
+@njit(cache=True, nogil=True)
+def _face_edge_slot(lf_v, f, a, b):
+    """Corner i of face f such that edge (corner i, corner i+1) is {a, b}; -1 if f has no such edge."""
+    for i in range(3):
+        u = lf_v[f, i]
+        w = lf_v[f, (i + 1) % 3]
+        if (u == a and w == b) or (u == b and w == a):
+            return i
+    return -1
+
+
+@njit(cache=True, nogil=True)
+def _has_edge(lf_v, lf_alive, nlf, a, b):
+    for f in range(nlf):
+        if lf_alive[f] and _face_edge_slot(lf_v, f, a, b) >= 0:
+            return True
+    return False
+
+
+@njit(cache=True, nogil=True)
+def _new_vertex(lv_pos, lv_glob, cnt, x):
+    k = cnt[0]
+    if k >= lv_pos.shape[0]:
+        return -1
+    lv_pos[k, 0] = x[0]
+    lv_pos[k, 1] = x[1]
+    lv_pos[k, 2] = x[2]
+    lv_glob[k] = -1
+    cnt[0] = k + 1
+    return k
+
+
+@njit(cache=True, nogil=True)
+def _new_face(lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, src, v0, v1, v2):
+    g = cnt[1]
+    if g >= lf_v.shape[0]:
+        return -1
+    lf_v[g, 0] = v0
+    lf_v[g, 1] = v1
+    lf_v[g, 2] = v2
+    lf_alive[g] = True
+    lf_root[g] = lf_root[src]
+    lf_tag[g] = lf_tag[src]
+    lf_changed[g] = True
+    cnt[1] = g + 1
+    return g
+
+
+@njit(cache=True, nogil=True)
+def _split_edge(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, a, b, t):
+    """Insert a vertex on edge {a, b} at parameter t from a; split every face on the edge. Returns its id."""
+    x = np.empty(3)
+    for k in range(3):
+        x[k] = lv_pos[a, k] + t * (lv_pos[b, k] - lv_pos[a, k])
+    xv = _new_vertex(lv_pos, lv_glob, cnt, x)
+    if xv < 0:
+        return -2
+    nlf = cnt[1]
+    bx = np.empty(3)
+    for f in range(nlf):
+        if not lf_alive[f]:
+            continue
+        i = _face_edge_slot(lf_v, f, a, b)
+        if i < 0:
+            continue
+        i1 = (i + 1) % 3
+        i2 = (i + 2) % 3
+        v1 = lf_v[f, i1]
+        v2 = lf_v[f, i2]
+        tt = t if lf_v[f, i] == a else 1.0 - t
+        for k in range(3):
+            bx[k] = (1.0 - tt) * lf_bary[f, i, k] + tt * lf_bary[f, i1, k]
+        g = _new_face(lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, f, xv, v1, v2)
+        if g < 0:
+            return -1
+        for k in range(3):
+            lf_bary[g, 0, k] = bx[k]
+            lf_bary[g, 1, k] = lf_bary[f, i1, k]
+            lf_bary[g, 2, k] = lf_bary[f, i2, k]
+        # face f keeps corners i and i2; its corner i1 becomes x.
+        lf_v[f, i1] = xv
+        for k in range(3):
+            lf_bary[f, i1, k] = bx[k]
+        lf_changed[f] = True
+    return xv
+
+
+@njit(cache=True, nogil=True)
+def _split_face(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, f, x, lam):
+    """Insert x (barycentric lam in face f) and split f into three faces. Returns the new vertex id."""
+    xv = _new_vertex(lv_pos, lv_glob, cnt, x)
+    if xv < 0:
+        return -2
+    bx = np.zeros(3)
+    for i in range(3):
+        for k in range(3):
+            bx[k] += lam[i] * lf_bary[f, i, k]
+    v0 = lf_v[f, 0]
+    v1 = lf_v[f, 1]
+    v2 = lf_v[f, 2]
+    g1 = _new_face(lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, f, v1, v2, xv)
+    g2 = _new_face(lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, f, v2, v0, xv)
+    if g1 < 0 or g2 < 0:
+        return -1
+    for k in range(3):
+        lf_bary[g1, 0, k] = lf_bary[f, 1, k]
+        lf_bary[g1, 1, k] = lf_bary[f, 2, k]
+        lf_bary[g1, 2, k] = bx[k]
+        lf_bary[g2, 0, k] = lf_bary[f, 2, k]
+        lf_bary[g2, 1, k] = lf_bary[f, 0, k]
+        lf_bary[g2, 2, k] = bx[k]
+    lf_v[f, 2] = xv
+    for k in range(3):
+        lf_bary[f, 2, k] = bx[k]
+    lf_changed[f] = True
+    return xv
+
+
+# ----------------------------------------------------------------------------------------------------------
+# One cut piece on the local mesh.
+
+
+@njit(cache=True, nogil=True)
+def _region_violation(x, cons, ncons):
+    """Largest violation max(c . x - e) over the region's half-spaces (<= 0 inside)."""
+    worst = -1e300
+    for j in range(ncons):
+        v = cons[j, 0] * x[0] + cons[j, 1] * x[1] + cons[j, 2] * x[2] - cons[j, 3]
+        if v > worst:
+            worst = v
+    return worst
+
+
+@njit(cache=True, nogil=True)
+def _clip_segment(x1, x2, cons, ncons):
+    """Parameter interval [u0, u1] of segment x1 + u (x2 - x1) inside the region (u0 > u1 when empty), and
+    the half-spaces that set each end (-1 where the segment's own end is inside)."""
+    u0 = 0.0
+    u1 = 1.0
+    j0 = -1
+    j1 = -1
+    for j in range(ncons):
+        f1 = cons[j, 0] * x1[0] + cons[j, 1] * x1[1] + cons[j, 2] * x1[2] - cons[j, 3]
+        f2 = cons[j, 0] * x2[0] + cons[j, 1] * x2[1] + cons[j, 2] * x2[2] - cons[j, 3]
+        if f1 > 0.0 and f2 > 0.0:
+            return 1.0, 0.0, -1, -1
+        if f1 <= 0.0 and f2 <= 0.0:
+            continue
+        u = f1 / (f1 - f2)
+        if f1 > 0.0:
+            if u > u0:
+                u0 = u
+                j0 = j
+        else:
+            if u < u1:
+                u1 = u
+                j1 = j
+    return u0, u1, j0, j1
+
+
+@njit(cache=True, nogil=True)
+def _walk_chord(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
+                p, q, plane, snap_base, snap_rel, snap_cap, cut, piece, ncut_box):
+    """Make the straight chord p -> q (lying on the plane) a chain of edges and mark them cut.
+
+    Returns 0 on success, 1 if the walk gave up (a defect: that part of the chord is left uncut), or a
+    negative code if a buffer is full.
+    """
+    cur = p
+    for _ in range(_MAX_WALK):
+        if cur == q:
+            return 0
+        nlf = cnt[1]
+        if _has_edge(lf_v, lf_alive, nlf, cur, q):
+            k = ncut_box[0]
+            if k >= cut.shape[0]:
+                return FULL_CUTS
+            cut[k, 0] = cur
+            cut[k, 1] = q
+            cut[k, 2] = piece
+            ncut_box[0] = k + 1
+            return 0
+        # Find the face around cur whose opposite edge the chord leaves through.
+        dq = np.empty(3)
+        for k in range(3):
+            dq[k] = lv_pos[q, k] - lv_pos[cur, k]
+        lq = np.sqrt(_dot(dq, dq))
+        best_f = -1
+        best_i = -1
+        best_t = 0.0
+        best_score = -1e300
+        for f in range(nlf):
+            if not lf_alive[f]:
+                continue
+            ic = -1
+            for i in range(3):
+                if lf_v[f, i] == cur:
+                    ic = i
+            if ic < 0:
+                continue
+            u = lf_v[f, (ic + 1) % 3]
+            w = lf_v[f, (ic + 2) % 3]
+            su = plane[0] * lv_pos[u, 0] + plane[1] * lv_pos[u, 1] + plane[2] * lv_pos[u, 2] - plane[3]
+            sw = plane[0] * lv_pos[w, 0] + plane[1] * lv_pos[w, 1] + plane[2] * lv_pos[w, 2] - plane[3]
+            if su * sw > 0.0:
+                continue
+            if su == sw:
+                continue
+            t = su / (su - sw)
+            # Direction check: the crossing must lie ahead of cur, toward q.
+            ahead = 0.0
+            for k in range(3):
+                ahead += (lv_pos[u, k] + t * (lv_pos[w, k] - lv_pos[u, k]) - lv_pos[cur, k]) * dq[k]
+            if ahead <= 0.0:
+                continue
+            score = ahead / (lq + 1e-300)
+            if score > best_score:
+                best_score = score
+                best_f = f
+                best_i = (ic + 1) % 3
+                best_t = t
+        if best_f < 0:
+            return 1
+        u = lf_v[best_f, best_i]
+        w = lf_v[best_f, (best_i + 1) % 3]
+        elen = _dist(lv_pos[u], lv_pos[w])
+        sd = _snap_dist(elen, snap_base, snap_rel, snap_cap)
+        if best_t * elen < sd:
+            nxt = u
+        elif (1.0 - best_t) * elen < sd:
+            nxt = w
+        else:
+            nxt = _split_edge(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
+                              u, w, best_t)
+            if nxt == -1:
+                return FULL_FACES
+            if nxt == -2:
+                return FULL_VERTICES
+        k = ncut_box[0]
+        if k >= cut.shape[0]:
+            return FULL_CUTS
+        cut[k, 0] = cur
+        cut[k, 1] = nxt
+        cut[k, 2] = piece
+        ncut_box[0] = k + 1
+        cur = nxt
+    return 1
+
+
+@njit(cache=True, nogil=True)
+def _apply_piece(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
+                 plane, cons, ncons, snap_base, snap_rel, snap_cap, snap_plane,
+                 cut, piece, ncut_box, s):
+    """Cut the local mesh along one piece. Returns the number of defects, or a negative status."""
+    nlv = cnt[0]
+    nlf = cnt[1]
+    # 1. Signed distances, snapped to the plane.
+    for v in range(nlv):
+        sv = plane[0] * lv_pos[v, 0] + plane[1] * lv_pos[v, 1] + plane[2] * lv_pos[v, 2] - plane[3]
+        if abs(sv) < snap_plane:
+            sv = 0.0
+        s[v] = sv
+    for f in range(nlf):
+        if not lf_alive[f]:
+            continue
+        for i in range(3):
+            a = lf_v[f, i]
+            b = lf_v[f, (i + 1) % 3]
+            if s[a] * s[b] < 0.0:
+                t = s[a] / (s[a] - s[b])
+                elen = _dist(lv_pos[a], lv_pos[b])
+                sd = _snap_dist(elen, snap_base, snap_rel, snap_cap)
+                if t * elen < sd:
+                    s[a] = 0.0
+                elif (1.0 - t) * elen < sd:
+                    s[b] = 0.0
+    for f in range(nlf):
+        lf_tag[f] = f
+
+    # 2./3. Chords per face. Each chord end is (kind, a, b, t, x): kind 0 = vertex a, 1 = edge {a,b} at t
+    # from a, 2 = inner point x of face f.
+    max_chords = nlf
+    ch_kind = np.zeros((max_chords, 2), np.int64)
+    ch_a = np.zeros((max_chords, 2), np.int64)
+    ch_b = np.zeros((max_chords, 2), np.int64)
+    ch_t = np.zeros((max_chords, 2))
+    ch_x = np.zeros((max_chords, 2, 3))
+    ch_face = np.zeros(max_chords, np.int64)
+    ch_con = np.full((max_chords, 2), -1, np.int64)
+    nch = 0
+    x1 = np.empty(3)
+    x2 = np.empty(3)
+    pk = np.zeros(2, np.int64)
+    pa = np.zeros(2, np.int64)
+    pb = np.zeros(2, np.int64)
+    pt = np.zeros(2)
+    for f in range(nlf):
+        if not lf_alive[f]:
+            continue
+        npts = 0
+        nzero = 0
+        for i in range(3):
+            if s[lf_v[f, i]] == 0.0:
+                nzero += 1
+        if nzero == 3:
+            continue  # face lies in the plane: its edges are cut by its neighbours, if at all.
+        for i in range(3):
+            a = lf_v[f, i]
+            b = lf_v[f, (i + 1) % 3]
+            if s[a] == 0.0:
+                if npts < 2:
+                    pk[npts] = 0
+                    pa[npts] = a
+                    pb[npts] = a
+                    pt[npts] = 0.0
+                npts += 1
+            elif s[a] * s[b] < 0.0:
+                if npts < 2:
+                    pk[npts] = 1
+                    # canonical edge orientation so both faces compute the same point
+                    if a < b:
+                        pa[npts] = a
+                        pb[npts] = b
+                        pt[npts] = s[a] / (s[a] - s[b])
+                    else:
+                        pa[npts] = b
+                        pb[npts] = a
+                        pt[npts] = s[b] / (s[b] - s[a])
+                npts += 1
+        if npts != 2:
+            continue
+        for j in range(2):
+            xa = lv_pos[pa[j]]
+            xb = lv_pos[pb[j]]
+            for k in range(3):
+                v = xa[k] + pt[j] * (xb[k] - xa[k])
+                if j == 0:
+                    x1[k] = v
+                else:
+                    x2[k] = v
+        seg = _dist(x1, x2)
+        if seg <= 0.0:
+            continue
+        u0, u1, j0, j1 = _clip_segment(x1, x2, cons, ncons)
+        if u1 - u0 <= 0.0:
+            continue
+        # Chords shorter than the snap cap only occur where the region ends (the blade's first or last
+        # position); dropping them ends the tear within the cap, at a vertex the next step starts from.
+        if (u1 - u0) * seg < snap_cap:
+            continue
+        c = nch
+        nch += 1
+        ch_face[c] = f
+        for j in range(2):
+            u = u0 if j == 0 else u1
+            off = u * seg if j == 0 else (1.0 - u) * seg
+            if off < snap_cap:
+                ch_kind[c, j] = pk[j]
+                ch_a[c, j] = pa[j]
+                ch_b[c, j] = pb[j]
+                ch_t[c, j] = pt[j]
+            else:
+                ch_kind[c, j] = 2
+                ch_con[c, j] = j0 if j == 0 else j1
+                for k in range(3):
+                    ch_x[c, j, k] = x1[k] + u * (x2[k] - x1[k])
+
+    # 4a. Edge crossings: one vertex per undirected edge, splitting both faces.
+    ends = np.full((nch, 2), -1, np.int64)
+    for c in range(nch):
+        for j in range(2):
+            if ch_kind[c, j] == 0:
+                ends[c, j] = ch_a[c, j]
+    for c in range(nch):
+        for j in range(2):
+            if ch_kind[c, j] != 1 or ends[c, j] >= 0:
+                continue
+            a = ch_a[c, j]
+            b = ch_b[c, j]
+            xv = _split_edge(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
+                             a, b, ch_t[c, j])
+            if xv == -1:
+                return FULL_FACES
+            if xv == -2:
+                return FULL_VERTICES
+            # the same edge may end other chords (the neighbour face's): share the vertex.
+            for c2 in range(c, nch):
+                for j2 in range(2):
+                    if ch_kind[c2, j2] == 1 and ch_a[c2, j2] == a and ch_b[c2, j2] == b:
+                        ends[c2, j2] = xv
+    # 4b. Inner points: locate the sub-face of the chord's face that holds the point; snap or split.
+    lam = np.empty(3)
+    for c in range(nch):
+        for j in range(2):
+            if ch_kind[c, j] != 2:
+                continue
+            x = ch_x[c, j]
+            # an inner point of this chord may coincide with the other end's vertex already inserted
+            best_f = -1
+            best_min = -1e300
+            nlf = cnt[1]
+            for g in range(nlf):
+                if not lf_alive[g] or lf_tag[g] != ch_face[c]:
+                    continue
+                if not _barycentric(x, lv_pos[lf_v[g, 0]], lv_pos[lf_v[g, 1]], lv_pos[lf_v[g, 2]], lam):
+                    continue
+                m = min(lam[0], min(lam[1], lam[2]))
+                if m > best_min:
+                    best_min = m
+                    best_f = g
+            if best_f < 0:
+                continue
+            g = best_f
+            # Snap to a corner or an edge of the sub-face, staying on the region boundary that ended the
+            # chord, so that the next step (whose region starts on that boundary) continues from the vertex.
+            inner_cap = 0.5 * snap_cap
+            xv = -1
+            for i in range(3):
+                vi = lf_v[g, i]
+                la = _dist(lv_pos[vi], lv_pos[lf_v[g, (i + 1) % 3]])
+                lb = _dist(lv_pos[vi], lv_pos[lf_v[g, (i + 2) % 3]])
+                sd = _snap_dist(min(la, lb), snap_base, snap_rel, inner_cap)
+                if _dist(x, lv_pos[vi]) < sd:
+                    xv = vi
+                    break
+            if xv < 0:
+                jc = ch_con[c, j]
+                for i in range(3):
+                    a = lf_v[g, i]
+                    b = lf_v[g, (i + 1) % 3]
+                    elen = _dist(lv_pos[a], lv_pos[b])
+                    sd = _snap_dist(elen, snap_base, snap_rel, inner_cap)
+                    dd, t = _point_segment_dist(x, lv_pos[a], lv_pos[b])
+                    if dd >= sd or not (0.0 < t < 1.0):
+                        continue
+                    if jc >= 0:  # slide along the boundary onto the edge
+                        fa = _dot(cons[jc], lv_pos[a]) - cons[jc, 3]
+                        fb = _dot(cons[jc], lv_pos[b]) - cons[jc, 3]
+                        if fa * fb >= 0.0:
+                            continue
+                        t = fa / (fa - fb)
+                        xe = np.empty(3)
+                        for k in range(3):
+                            xe[k] = lv_pos[a, k] + t * (lv_pos[b, k] - lv_pos[a, k])
+                        if _dist(xe, x) >= sd:
+                            continue
+                    lmin = _snap_dist(elen, snap_base, snap_rel, snap_cap)
+                    if t * elen < lmin or (1.0 - t) * elen < lmin:
+                        continue
+                    xv = _split_edge(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
+                                     lf_changed, cnt, a, b, t)
+                    if xv == -1:
+                        return FULL_FACES
+                    if xv == -2:
+                        return FULL_VERTICES
+                    break
+            if xv < 0:
+                _barycentric(x, lv_pos[lf_v[g, 0]], lv_pos[lf_v[g, 1]], lv_pos[lf_v[g, 2]], lam)
+                xv = _split_face(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed,
+                                 cnt, g, x, lam)
+                if xv == -1:
+                    return FULL_FACES
+                if xv == -2:
+                    return FULL_VERTICES
+            ends[c, j] = xv
+    # 4c. Chords become chains of cut edges.
+    defects = 0
+    for c in range(nch):
+        p = ends[c, 0]
+        q = ends[c, 1]
+        if p < 0 or q < 0 or p == q:
+            continue
+        r = _walk_chord(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
+                        p, q, plane, snap_base, snap_rel, snap_cap, cut, piece, ncut_box)
+        if r < 0:
+            return r
+        defects += r
+    return defects
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Splitting vertices along cut edges (width 0).
+
+
+@njit(cache=True, nogil=True)
+def _is_cut(cut, ncut, a, b):
+    for k in range(ncut):
+        if (cut[k, 0] == a and cut[k, 1] == b) or (cut[k, 0] == b and cut[k, 1] == a):
+            return True
+    return False
+
+
+@njit(cache=True, nogil=True)
+def _find(parent, i):
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]
+        i = parent[i]
+    return i
+
+
+@njit(cache=True, nogil=True)
+def _split_fans(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, cut, ncut, planes, lip_v, lip_dir,
+                nlip_box, lv_dup_of):
+    """Give every fan of faces around a cut vertex, separated by cut edges, its own vertex."""
+    nlv = cnt[0]
+    nlf = cnt[1]
+    on_cut = np.zeros(nlv, np.bool_)
+    for k in range(ncut):
+        on_cut[cut[k, 0]] = True
+        on_cut[cut[k, 1]] = True
+    fan = np.empty(nlf, np.int64)
+    parent = np.empty(nlf, np.int64)
+    corner = np.empty(nlf, np.int64)
+    cen = np.empty(3)
+    for v in range(nlv):
+        if not on_cut[v]:
+            continue
+        nf = 0
+        for f in range(nlf):
+            if not lf_alive[f]:
+                continue
+            for i in range(3):
+                if lf_v[f, i] == v:
+                    fan[nf] = f
+                    corner[nf] = i
+                    nf += 1
+                    break
+        for i in range(nf):
+            parent[i] = i
+        # join faces across shared, uncut edges at v
+        for i in range(nf):
+            fi = fan[i]
+            ci = corner[i]
+            for side in range(2):
+                w = lf_v[fi, (ci + 1 + side) % 3]
+                if _is_cut(cut, ncut, v, w):
+                    continue
+                for j in range(i + 1, nf):
+                    fj = fan[j]
+                    if _face_edge_slot(lf_v, fj, v, w) >= 0:
+                        ri = _find(parent, i)
+                        rj = _find(parent, j)
+                        if ri != rj:
+                            parent[rj] = ri
+        # lip direction: the side of the cut plane the fan lies on
+        pl = -1
+        for k in range(ncut):
+            if cut[k, 0] == v or cut[k, 1] == v:
+                pl = cut[k, 2]
+                break
+        first_root = -1
+        ngroups = 0
+        for i in range(nf):
+            r = _find(parent, i)
+            if r != i:
+                continue
+            ngroups += 1
+        if ngroups < 2:
+            continue
+        for i in range(nf):
+            r = _find(parent, i)
+            if r != i:
+                continue
+            # side of this fan: sign of the summed centroid distances of its faces
+            ssum = 0.0
+            for j in range(nf):
+                if _find(parent, j) != r:
+                    continue
+                fj = fan[j]
+                for k in range(3):
+                    cen[k] = (lv_pos[lf_v[fj, 0], k] + lv_pos[lf_v[fj, 1], k] + lv_pos[lf_v[fj, 2], k]) / 3.0
+                ssum += planes[pl, 0] * cen[0] + planes[pl, 1] * cen[1] + planes[pl, 2] * cen[2] - planes[pl, 3]
+            sign = 1.0 if ssum >= 0.0 else -1.0
+            if first_root < 0:
+                first_root = r
+                target = v
+            else:
+                target = _new_vertex(lv_pos, lv_glob, cnt, lv_pos[v])
+                if target < 0:
+                    return FULL_VERTICES
+                lv_dup_of[target] = v
+                for j in range(nf):
+                    if _find(parent, j) == r:
+                        lf_v[fan[j], corner[j]] = target
+                        lf_changed[fan[j]] = True
+            k = nlip_box[0]
+            if k < lip_v.shape[0]:
+                lip_v[k] = target
+                for m in range(3):
+                    lip_dir[k, m] = sign * planes[pl, m]
+                nlip_box[0] = k + 1
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The step.
+
+
+@njit(cache=True, nogil=True)
+def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons, nbox_cons, nboxes,
+              snap_base, snap_rel, snap_cap, snap_plane, vmap,
+              out_vpos, out_fvert, out_froot, out_fbary, out_removed, out_lip_v, out_lip_dir, counts):
+    """Plan one tear step on the candidate faces ``cand`` (alive face slots).
+
+    Args:
+        vertex_pos: float64 (V, 3) vertex positions.
+        face_vert: int32 (F, 3) face corners.
+        cand: int32 (C,) candidate face slots.
+        planes: float64 (P, 4) cut planes (n, d).
+        cons: float64 (P, K, 4) half-spaces bounding each piece; ncons: int64 (P,) how many are used.
+        boxes: float64 (B, 5) slab of each removal box (n, d, half width); box_cons, nbox_cons: as cons.
+        nboxes: number of removal boxes (0 for a width-0 tear, which splits vertices along the cut).
+        vmap: int32 (V,) scratch, all -1 on entry and on return.
+        out_*: output buffers. New vertices are referred to as -(k + 1) in ``out_fvert``.
+        counts: int64 (N_COUNTS,) filled with the counts and the status.
+
+    Face slots in ``out_removed`` are the candidates that no longer exist as they were; ``out_fvert`` rows are
+    the faces to write (new ones and rewired ones), each with the input face it came from in ``out_froot`` and
+    its corners' barycentric coordinates with respect to that face in ``out_fbary``.
+    """
+    for k in range(N_COUNTS):
+        counts[k] = 0
+    nc = cand.shape[0]
+    lvc = 3 * nc + out_vpos.shape[0]
+    lfc = out_fvert.shape[0]
+    lv_pos = np.empty((lvc, 3))
+    lv_glob = np.empty(lvc, np.int64)
+    lv_dup_of = np.full(lvc, -1, np.int64)
+    lf_v = np.empty((lfc, 3), np.int64)
+    lf_alive = np.zeros(lfc, np.bool_)
+    lf_root = np.empty(lfc, np.int64)
+    lf_tag = np.empty(lfc, np.int64)
+    lf_bary = np.zeros((lfc, 3, 3))
+    lf_changed = np.zeros(lfc, np.bool_)
+    cnt = np.zeros(2, np.int64)
+    if nc > lfc:
+        counts[STATUS] = FULL_FACES
+        return
+    # Copy the candidates into the local mesh.
+    for ci in range(nc):
+        f = cand[ci]
+        for i in range(3):
+            g = face_vert[f, i]
+            lv = vmap[g]
+            if lv < 0:
+                lv = cnt[0]
+                cnt[0] += 1
+                vmap[g] = lv
+                lv_glob[lv] = g
+                for k in range(3):
+                    lv_pos[lv, k] = vertex_pos[g, k]
+            lf_v[ci, i] = lv
+            lf_bary[ci, i, i] = 1.0
+        lf_alive[ci] = True
+        lf_root[ci] = ci
+        lf_changed[ci] = False
+    cnt[1] = nc
+    for lv in range(cnt[0]):
+        vmap[lv_glob[lv]] = -1
+
+    cut = np.empty((4 * lfc, 3), np.int64)
+    ncut_box = np.zeros(1, np.int64)
+    s = np.empty(lvc)
+    defects = 0
+    for p in range(planes.shape[0]):
+        r = _apply_piece(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
+                         planes[p], cons[p], ncons[p], snap_base, snap_rel, snap_cap, snap_plane,
+                         cut, p, ncut_box, s)
+        if r < 0:
+            counts[STATUS] = r
+            return
+        defects += r
+
+    nlip_box = np.zeros(1, np.int64)
+    if nboxes == 0:
+        r = _split_fans(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, cut, ncut_box[0], planes,
+                        out_lip_v, out_lip_dir, nlip_box, lv_dup_of)
+        if r < 0:
+            counts[STATUS] = r
+            return
+    else:
+        cen = np.empty(3)
+        for f in range(cnt[1]):
+            if not lf_alive[f]:
+                continue
+            for k in range(3):
+                cen[k] = (lv_pos[lf_v[f, 0], k] + lv_pos[lf_v[f, 1], k] + lv_pos[lf_v[f, 2], k]) / 3.0
+            for b in range(nboxes):
+                sb = boxes[b, 0] * cen[0] + boxes[b, 1] * cen[1] + boxes[b, 2] * cen[2] - boxes[b, 3]
+                if abs(sb) < boxes[b, 4] and _region_violation(cen, box_cons[b], nbox_cons[b]) < 0.0:
+                    lf_alive[f] = False
+                    lf_changed[f] = True
+                    break
+
+    # Emit. New local vertices get output numbers in creation order; only referenced ones are kept.
+    nlv = cnt[0]
+    used = np.zeros(nlv, np.bool_)
+    for f in range(cnt[1]):
+        if lf_alive[f]:
+            for i in range(3):
+                used[lf_v[f, i]] = True
+    out_id = np.full(nlv, -1, np.int64)
+    nnew = 0
+    for v in range(nlv):
+        if lv_glob[v] >= 0:
+            out_id[v] = lv_glob[v]
+        elif used[v]:
+            if nnew >= out_vpos.shape[0]:
+                counts[STATUS] = FULL_VERTICES
+                return
+            for k in range(3):
+                out_vpos[nnew, k] = lv_pos[v, k]
+            out_id[v] = -(nnew + 1)
+            nnew += 1
+    nrem = 0
+    for ci in range(nc):
+        if lf_changed[ci] or not lf_alive[ci]:
+            out_removed[nrem] = cand[ci]
+            nrem += 1
+    nout = 0
+    for f in range(cnt[1]):
+        if not lf_alive[f] or not lf_changed[f]:
+            continue
+        if f < nc and not lf_changed[f]:
+            continue
+        for i in range(3):
+            out_fvert[nout, i] = out_id[lf_v[f, i]]
+            for k in range(3):
+                out_fbary[nout, i, k] = lf_bary[f, i, k]
+        out_froot[nout] = cand[lf_root[f]]
+        nout += 1
+    nlip = nlip_box[0]
+    for k in range(nlip):
+        out_lip_v[k] = out_id[out_lip_v[k]]
+    counts[N_NEW_VERTICES] = nnew
+    counts[N_FACES_OUT] = nout
+    counts[N_REMOVED] = nrem
+    counts[N_LIPS] = nlip
+    counts[N_DEFECTS] = defects
+    counts[STATUS] = OK

@@ -1,0 +1,47 @@
+"""Geometric tolerances, all relative to the size of the mesh.
+
+A 10 cm organ and a 274-unit scan must tear alike, so no tolerance is an absolute length. Every value here
+is derived from the largest extent of the mesh's bounding box when the mesh is loaded, and the hard snap cap
+stays below 0.001 of that extent, as the tear contract promises.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+#: The snap distance never exceeds this fraction of the mesh's largest extent.
+SNAP_CAP_FRACTION = 9.0e-4
+
+
+@dataclass(frozen=True)
+class Tolerances:
+    """Lengths in mesh units used by the tear kernels.
+
+    Attributes:
+        extent: largest extent of the mesh's bounding box.
+        snap_base: a crossing closer than this to a vertex or edge always snaps to it.
+        snap_rel: a crossing closer than this fraction of the local edge length snaps, up to ``snap_cap``.
+        snap_cap: hard upper bound of any snap distance (below 0.001 of ``extent``).
+        plane: a vertex closer than this to a cut plane counts as lying on it.
+        motion: a blade whose ends both move less than this between samples sweeps nothing.
+    """
+
+    extent: float
+    snap_base: float
+    snap_rel: float
+    snap_cap: float
+    plane: float
+    motion: float
+
+    @classmethod
+    def for_extent(cls, extent: float) -> "Tolerances":
+        if not extent > 0.0:
+            raise ValueError(f"extent must be positive, got {extent!r}")
+        return cls(
+            extent=float(extent),
+            snap_base=2.0e-4 * extent,
+            snap_rel=0.03,
+            snap_cap=SNAP_CAP_FRACTION * extent,
+            plane=SNAP_CAP_FRACTION * extent,
+            motion=1.0e-6 * extent,
+        )
