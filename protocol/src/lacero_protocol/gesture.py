@@ -44,16 +44,28 @@ class Gesture:
     samples: tuple[GestureSample, ...]
 
 
+def _finite_number(v, what: str, where: str) -> float | None:
+    """v as a finite float, or None if it is not a number (bools are not numbers)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return None
+    try:
+        f = float(v)  # a JSON integer beyond float range overflows here
+    except OverflowError:
+        raise GestureError(f"{where}: {what} holds a number too large for a float") from None
+    if not math.isfinite(f):
+        raise GestureError(f"{where}: {what} holds NaN or infinity")
+    return f
+
+
 def _finite_vector(value, n: int, what: str, where: str) -> tuple[float, ...]:
     if not isinstance(value, list) or len(value) != n:
         raise GestureError(f"{where}: {what} must be a list of {n} numbers, got {json.dumps(value)}")
     out = []
     for v in value:
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
+        f = _finite_number(v, what, where)
+        if f is None:
             raise GestureError(f"{where}: {what} must hold numbers, got {json.dumps(value)}")
-        if not math.isfinite(v):
-            raise GestureError(f"{where}: {what} holds NaN or infinity")
-        out.append(float(v))
+        out.append(f)
     return tuple(out)
 
 
@@ -71,7 +83,8 @@ def parse_header(obj, where: str) -> ToolSpec:
         raise GestureError(f"{where}: the header must be a JSON object")
     if obj.get("format") != FORMAT:
         raise GestureError(f"{where}: header 'format' must be {FORMAT!r}, got {obj.get('format')!r}")
-    if obj.get("version") != VERSION:
+    version = obj.get("version")
+    if type(version) is not int or version != VERSION:
         raise GestureError(f"{where}: unsupported gesture version {obj.get('version')!r} (this reader knows 1)")
     tool = obj.get("tool")
     if not isinstance(tool, dict):
@@ -81,11 +94,11 @@ def parse_header(obj, where: str) -> ToolSpec:
         raise GestureError(f"{where}: tool kind must be one of {', '.join(TOOL_KINDS)}, got {kind!r}")
     blade = tool.get("blade_length")
     if kind == "scalpel":
-        if isinstance(blade, bool) or not isinstance(blade, (int, float)) or not math.isfinite(blade) \
-                or blade <= 0:
+        value = _finite_number(blade, "blade_length", where)
+        if value is None or value <= 0:
             raise GestureError(f"{where}: scalpel blade_length must be a positive number of metres, "
                                f"got {json.dumps(blade)}")
-        blade = float(blade)
+        blade = value
     extra = {k: v for k, v in tool.items() if k not in ("kind", "blade_length")}
     return ToolSpec(kind=kind, blade_length=blade, extra=extra)
 
@@ -96,16 +109,18 @@ def parse_sample(obj, where: str, default_tool: str, previous_t: float | None) -
     for key in ("t", "p", "q"):
         if key not in obj:
             raise GestureError(f"{where}: sample is missing {key!r}")
-    t = obj["t"]
-    if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t):
-        raise GestureError(f"{where}: 't' must be a finite number of seconds, got {json.dumps(t)}")
+    t = _finite_number(obj["t"], "'t'", where)
+    if t is None:
+        raise GestureError(f"{where}: 't' must be a finite number of seconds, got {json.dumps(obj['t'])}")
     if previous_t is not None and t < previous_t:
         raise GestureError(f"{where}: time goes backwards ({t} after {previous_t})")
     p = _finite_vector(obj["p"], 3, "'p'", where)
     q = _finite_vector(obj["q"], 4, "'q'", where)
-    norm = math.sqrt(sum(c * c for c in q))
-    if norm < 1e-12:
+    scale = max(abs(c) for c in q)
+    if scale == 0.0:
         raise GestureError(f"{where}: 'q' is a zero quaternion")
+    q = tuple(c / scale for c in q)  # scale first so the norm cannot overflow or underflow
+    norm = math.sqrt(sum(c * c for c in q))
     q = tuple(c / norm for c in q)
     active = obj.get("active", True)
     if not isinstance(active, bool):

@@ -66,6 +66,8 @@ def _check_out(path: Path, what: str) -> None:
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
         raise ValueError(f"{path}: the folder for {what} does not exist")
+    if path.is_dir():
+        raise ValueError(f"{path}: {what} names a folder, not a file")
 
 
 def cmd_tear(args) -> int:

@@ -63,8 +63,12 @@ def load_mesh(path: str | Path) -> LoadedMesh:
     path = Path(path)
     if not path.is_file():
         raise MeshError(f"{path}: no such mesh file")
+    if path.stat().st_size == 0:
+        raise MeshError(f"{path}: the mesh file is empty")
     try:
         loaded = trimesh.load(str(path), process=False)
+    except ImportError:  # trimesh reaches for optional decoders when a text file is not valid text
+        raise MeshError(f"{path}: cannot read mesh (not a valid {path.suffix or 'mesh'} file)") from None
     except Exception as exc:  # trimesh raises many kinds for unreadable input
         raise MeshError(f"{path}: cannot read mesh ({type(exc).__name__}: {exc})") from None
     scene = None

@@ -548,7 +548,7 @@ def _apply_piece(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_c
             g = best_f
             # Snap to a corner or an edge of the sub-face, staying on the region boundary that ended the
             # chord, so that the next step (whose region starts on that boundary) continues from the vertex.
-            inner_cap = 0.5 * snap_cap
+            inner_cap = 0.95 * snap_cap
             xv = -1
             for i in range(3):
                 vi = lf_v[g, i]
@@ -611,6 +611,117 @@ def _apply_piece(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_c
             return r
         defects += r
     return defects
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Quality: flip uncut diagonals inside one input face when that raises the smallest angle.
+
+
+@njit(cache=True, nogil=True)
+def _min_angle_cos(pa, pb, pc):
+    """Largest cosine of the three angles of triangle abc (1.0 for a degenerate one)."""
+    worst = -1.0
+    for i in range(3):
+        if i == 0:
+            o, p, q = pa, pb, pc
+        elif i == 1:
+            o, p, q = pb, pc, pa
+        else:
+            o, p, q = pc, pa, pb
+        u0 = p[0] - o[0]
+        u1 = p[1] - o[1]
+        u2 = p[2] - o[2]
+        v0 = q[0] - o[0]
+        v1 = q[1] - o[1]
+        v2 = q[2] - o[2]
+        nu = np.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+        nv = np.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+        if nu <= 0.0 or nv <= 0.0:
+            return 1.0
+        c = (u0 * v0 + u1 * v1 + u2 * v2) / (nu * nv)
+        if c > worst:
+            worst = c
+    return worst
+
+
+@njit(cache=True, nogil=True)
+def _normal(pa, pb, pc):
+    u = pb - pa
+    v = pc - pa
+    return np.array([u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]])
+
+
+@njit(cache=True, nogil=True)
+def _improve_angles(lv_pos, lf_v, lf_alive, lf_root, lf_bary, lf_changed, cnt, cut, ncut, passes):
+    """Flip the shared edge of two changed faces cut from the same input face (so the flip keeps the surface
+    exactly) when the quad is convex and the flip raises the smaller of their smallest angles."""
+    nlf = cnt[1]
+    bu = np.empty(3)
+    bb = np.empty(3)
+    bv = np.empty(3)
+    ba = np.empty(3)
+    for _ in range(passes):
+        flipped = 0
+        for f in range(nlf):
+            if not lf_alive[f] or not lf_changed[f]:
+                continue
+            for i in range(3):
+                u = lf_v[f, i]
+                v = lf_v[f, (i + 1) % 3]
+                a = lf_v[f, (i + 2) % 3]
+                if _is_cut(cut, ncut, u, v):
+                    continue
+                g = -1
+                jg = -1
+                for h in range(nlf):
+                    if h == f or not lf_alive[h] or not lf_changed[h] or lf_root[h] != lf_root[f]:
+                        continue
+                    for j in range(3):
+                        if lf_v[h, j] == v and lf_v[h, (j + 1) % 3] == u:
+                            g = h
+                            jg = j
+                    if g >= 0:
+                        break
+                if g < 0:
+                    continue
+                b = lf_v[g, (jg + 2) % 3]
+                if a == b or _has_edge(lf_v, lf_alive, nlf, a, b):
+                    continue
+                pu = lv_pos[u]
+                pv = lv_pos[v]
+                pa = lv_pos[a]
+                pb = lv_pos[b]
+                n0 = _normal(pu, pv, pa)
+                n1 = _normal(pu, pb, pa)
+                n2 = _normal(pb, pv, pa)
+                if _dot(n1, n0) <= 0.0 or _dot(n2, n0) <= 0.0:
+                    continue  # not convex: the flip would fold the surface
+                old = max(_min_angle_cos(pu, pv, pa), _min_angle_cos(pv, pu, pb))
+                new = max(_min_angle_cos(pu, pb, pa), _min_angle_cos(pb, pv, pa))
+                if new >= old - 1e-9:
+                    continue
+                for k in range(3):
+                    bu[k] = lf_bary[f, i, k]
+                    bv[k] = lf_bary[f, (i + 1) % 3, k]
+                    ba[k] = lf_bary[f, (i + 2) % 3, k]
+                    bb[k] = lf_bary[g, (jg + 2) % 3, k]
+                lf_v[f, 0] = u
+                lf_v[f, 1] = b
+                lf_v[f, 2] = a
+                lf_v[g, 0] = b
+                lf_v[g, 1] = v
+                lf_v[g, 2] = a
+                for k in range(3):
+                    lf_bary[f, 0, k] = bu[k]
+                    lf_bary[f, 1, k] = bb[k]
+                    lf_bary[f, 2, k] = ba[k]
+                    lf_bary[g, 0, k] = bb[k]
+                    lf_bary[g, 1, k] = bv[k]
+                    lf_bary[g, 2, k] = ba[k]
+                flipped += 1
+                break
+        if flipped == 0:
+            break
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -806,6 +917,7 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
             return
         defects += r
 
+    _improve_angles(lv_pos, lf_v, lf_alive, lf_root, lf_bary, lf_changed, cnt, cut, ncut_box[0], 4)
     nlip_box = np.zeros(1, np.int64)
     if nboxes == 0:
         r = _split_fans(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, cut, ncut_box[0], planes,

@@ -1,0 +1,389 @@
+"""Tear engine: invariants on meshes built in code (and the shared models when present)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import trimesh
+
+from lacero_server.mesh.default_tissue import slab
+from lacero_server.mesh.tissue import TissueMesh
+from lacero_server.tear.engine import BladeSample, TearEngine
+from meshcheck import (assert_original_vertices_unmoved, assert_valid, boundary_edge_count, creased,
+                       edge_counts, icosphere, line, live, shared_model, sheet, tear, thin_sheet,
+                       vertical_stroke)
+
+
+def curved_path(n=40, x0=-0.04, x1=0.04, amp=0.01):
+    xs = np.linspace(x0, x1, n)
+    return [(x, amp * math.sin(2 * math.pi * (x - x0) / (x1 - x0))) for x in xs]
+
+
+def lips(mesh: TissueMesh, faces_in=None):
+    """Vertices on the boundary of the live mesh that were not on the input's boundary."""
+    pos, faces = live(mesh)
+    uniq, count = edge_counts(faces)
+    b = np.unique(uniq[count == 1])
+    if faces_in is not None:
+        u_in, c_in = edge_counts(np.asarray(faces_in))
+        b = np.setdiff1d(b, np.unique(u_in[c_in == 1]))
+    return b
+
+
+def assert_sides_share_nothing(mesh, normal, offset, region_lo, region_hi, tol):
+    """No vertex on the cut plane (inside the cut's bounding box) has faces on both sides of it."""
+    pos, faces = live(mesh)
+    cen = pos[faces].mean(axis=1)
+    s_face = cen @ normal - offset
+    on_plane = np.abs(pos @ normal - offset) <= tol
+    inside = np.all((pos >= region_lo) & (pos <= region_hi), axis=1)
+    for v in np.flatnonzero(on_plane & inside):
+        f = np.flatnonzero((faces == v).any(axis=1))
+        if len(f) == 0:
+            continue
+        sides = np.sign(s_face[f][np.abs(s_face[f]) > 1e-12])
+        assert len(np.unique(sides)) <= 1, f"vertex {v} at {pos[v]} is shared by both sides of the tear"
+
+
+# -- width 0 ---------------------------------------------------------------------------------------------------
+
+
+def test_straight_slit_on_closed_slab_has_one_opening_and_separates_sides():
+    pos, faces = slab()
+    path = line((-0.03, 0.001), (0.03, 0.001), 0.002)
+    mesh, engine, _ = tear(pos, faces, vertical_stroke(path, -0.004, 0.02))
+    p, f = assert_valid(mesh, pos, faces)
+    assert_original_vertices_unmoved(mesh, pos)
+    # the slit is one closed boundary loop along y = 0.001 on the top surface, from x = -0.03 to 0.03
+    b = lips(mesh, faces)
+    assert len(b) > 20
+    assert np.allclose(p[b, 1], 0.001, atol=engine.tol.snap_cap)
+    assert np.allclose(p[b, 2], 0.0)
+    assert p[b, 0].min() == pytest.approx(-0.03, abs=engine.tol.snap_cap)
+    assert p[b, 0].max() == pytest.approx(0.03, abs=engine.tol.snap_cap)
+    tm = trimesh.Trimesh(p, f, process=False)
+    assert tm.euler_number == 1  # a closed surface (2) with one hole
+    assert_sides_share_nothing(mesh, np.array([0, 1.0, 0]), 0.001, np.array([-0.0299, -1, -1]),
+                               np.array([0.0299, 1, 1]), engine.tol.snap_cap)
+    # the slit's two ends stay single vertices; every interior point has two copies
+    key = [tuple(r) for r in np.round(p[b], 12)]
+    counts = {k: key.count(k) for k in key}
+    assert sorted(counts.values()).count(1) == 2
+
+
+def test_many_small_steps_cut_the_same_line_as_one_step():
+    pos, faces = sheet()
+    path = [(-0.035, -0.01), (0.035, 0.012)]
+    one, e1, _ = tear(pos, faces, vertical_stroke(path, -0.003, 0.01))
+    fine_path = line(path[0], path[1], 0.0012)
+    assert len(fine_path) >= 60
+    many, e2, _ = tear(pos, faces, vertical_stroke(fine_path, -0.003, 0.01))
+    assert_valid(one, pos, faces)
+    assert_valid(many, pos, faces)
+    p1, p2 = live(one)[0], live(many)[0]
+    b1, b2 = lips(one, faces), lips(many, faces)
+    d = np.array(path[1]) - np.array(path[0])
+    nrm = np.array([-d[1], d[0]]) / np.linalg.norm(d)
+    # both cuts lie on the same line, within the snap tolerance
+    for p, b, e in ((p1, b1, e1), (p2, b2, e2)):
+        off = (p[b, :2] - path[0]) @ nrm
+        assert np.abs(off).max() <= e.tol.snap_cap
+    # and cover the same extent of it
+    along1 = (p1[b1, :2] - path[0]) @ (d / np.linalg.norm(d))
+    along2 = (p2[b2, :2] - path[0]) @ (d / np.linalg.norm(d))
+    assert along1.min() == pytest.approx(along2.min(), abs=2 * e1.tol.snap_cap)
+    assert along1.max() == pytest.approx(along2.max(), abs=2 * e1.tol.snap_cap)
+    # every crossing of a sheet edge appears in both
+    nearest = np.linalg.norm(p1[b1][:, None, :] - p2[b2][None, :, :], axis=-1).min(axis=1)
+    # each cut may snap a crossing by up to the snap cap, in opposite directions
+    assert nearest.max() <= 2 * e1.tol.snap_cap, "the one-step cut has crossings the 60-step cut lacks"
+
+
+def test_curved_stroke_follows_the_curve():
+    pos, faces = slab()
+    path = curved_path()
+    mesh, engine, _ = tear(pos, faces, vertical_stroke(path, -0.004, 0.02))
+    p, _ = assert_valid(mesh, pos, faces)
+    b = lips(mesh, faces)
+    # every lip vertex lies on the curve y = amp sin(...) within the chord error of 2 mm steps + snap
+    x = p[b, 0]
+    y_curve = 0.01 * np.sin(2 * np.pi * (x + 0.04) / 0.08)
+    assert np.abs(p[b, 1] - y_curve).max() < 2e-4
+    assert boundary_edge_count(live(mesh)[1]) > 50
+
+
+def test_blade_outside_the_mesh_and_inactive_samples_tear_nothing():
+    pos, faces = slab()
+    far = vertical_stroke(line((0.2, 0.2), (0.3, 0.2), 0.002), -0.004, 0.02)
+    above = vertical_stroke(line((-0.02, 0), (0.02, 0), 0.002), 0.001, 0.02)  # tip above the surface
+    inactive = [BladeSample(s.tip, s.end, False) for s in vertical_stroke(line((-0.02, 0), (0.02, 0), 0.002),
+                                                                           -0.004, 0.02)]
+    for samples in (far, above, inactive):
+        mesh, _, records = tear(pos, faces, samples)
+        assert all(r.is_empty for r in records)
+        assert mesh.face_count == len(faces)
+
+
+def test_inactive_sample_ends_the_stroke_and_nothing_bridges_the_gap():
+    pos, faces = sheet()
+    s = vertical_stroke(line((-0.04, 0.0), (0.04, 0.0), 0.002), -0.003, 0.01)
+    gap = [BladeSample(x.tip, x.end, not (15 <= i <= 25)) for i, x in enumerate(s)]
+    mesh, engine, _ = tear(pos, faces, gap)
+    p, f = assert_valid(mesh, pos, faces)
+    b = lips(mesh, faces)
+    x = p[b, 0]
+    gap_lo, gap_hi = s[14].tip[0], s[26].tip[0]
+    assert not ((x > gap_lo + engine.tol.snap_cap) & (x < gap_hi - engine.tol.snap_cap)).any()
+
+
+def test_blade_that_does_not_move_tears_nothing_and_the_stroke_goes_on():
+    pos, faces = sheet()
+    s = vertical_stroke(line((-0.02, 0.0), (0.02, 0.0), 0.002), -0.003, 0.01)
+    still = s[:5] + [s[4]] * 5 + s[5:]
+    m1, _, _ = tear(pos, faces, s)
+    m2, _, _ = tear(pos, faces, still)
+    assert_valid(m2, pos, faces)
+    assert np.array_equal(live(m1)[1], live(m2)[1])
+
+
+def test_thin_part_tears_through_both_surfaces():
+    pos, faces = thin_sheet()
+    # a blade longer than the plate is thick, tip below the bottom surface
+    s = vertical_stroke(line((-0.03, 0.0005), (0.03, 0.0005), 0.002), -0.004, 0.01)
+    mesh, engine, _ = tear(pos, faces, s)
+    p, f = assert_valid(mesh, pos, faces)
+    b = lips(mesh, faces)
+    assert set(np.round(p[b, 2], 9)) == {0.0, -0.002}
+    tm = trimesh.Trimesh(p, f, process=False)
+    assert tm.euler_number == 0  # two holes in a closed surface
+
+
+def test_restart_on_an_existing_tear_and_cross_an_old_tear():
+    pos, faces = slab()
+    first = vertical_stroke(line((-0.03, 0.0), (0.0, 0.0), 0.002), -0.004, 0.02)
+    again = vertical_stroke(line((0.0, 0.0), (0.03, 0.0), 0.002), -0.004, 0.02)  # restart at the old end
+    crossing = vertical_stroke(line((-0.015, -0.02), (-0.015, 0.02), 0.002), -0.004, 0.02)
+    mesh = TissueMesh(pos, faces)
+    engine = TearEngine(mesh)
+    for stroke in (first, again, crossing):
+        for x in stroke:
+            engine.step(x)
+        engine.end_stroke()
+    p, f = assert_valid(mesh, pos, faces)
+    tm = trimesh.Trimesh(p, f, process=False)
+    # the restart continues the slit (one opening); the cross splits nothing off: still one boundary loop
+    assert tm.euler_number == 1
+    b = lips(mesh, faces)
+    on_first = np.abs(p[b, 1]) <= engine.tol.snap_cap
+    on_cross = np.abs(p[b, 0] + 0.015) <= engine.tol.snap_cap
+    assert (on_first | on_cross).all()
+    assert p[b[on_first], 0].max() == pytest.approx(0.03, abs=engine.tol.snap_cap)
+    assert p[b[on_cross], 1].min() == pytest.approx(-0.02, abs=engine.tol.snap_cap)
+
+
+def test_grazing_blade_keeps_the_mesh_valid():
+    pos, faces = icosphere(4, 0.05)
+    # the tip skims just under the top of the sphere
+    s = vertical_stroke(line((-0.02, 0.0), (0.02, 0.0), 0.001), 0.0499, 0.02)
+    mesh, _, _ = tear(pos, faces, s)
+    assert_valid(mesh, pos, faces)
+
+
+def test_random_strokes_keep_every_invariant():
+    rng = np.random.default_rng(7)
+    for mesh_fn in (lambda: icosphere(3, 0.05), creased, thin_sheet):
+        pos, faces = mesh_fn()
+        lo, hi = pos.min(0), pos.max(0)
+        mesh = TissueMesh(pos, faces)
+        engine = TearEngine(mesh)
+        for _ in range(6):
+            a = lo + (hi - lo) * rng.uniform(0.2, 0.8, 3)
+            b = lo + (hi - lo) * rng.uniform(0.2, 0.8, 3)
+            axis = rng.normal(size=3)
+            axis /= np.linalg.norm(axis)
+            length = float((hi - lo).max())
+            for pnt in line(a, b, 0.002):
+                tip = np.asarray(pnt) - 0.5 * length * axis
+                engine.step(BladeSample(tip, tip + length * axis, True))
+            engine.end_stroke()
+        # Known gap: a crossing just beyond the snap cap from a long edge can leave a face under 1 degree
+        # (see test_no_new_slivers_where_snapping_cannot_reach). Measured: 1 on the sphere and the thin plate,
+        # 12 on the creased box after six random strokes; the bound keeps that from growing unnoticed.
+        assert_valid(mesh, pos, faces, new_slivers=12)
+        assert_original_vertices_unmoved(mesh, pos)
+        assert engine.defects == 0
+
+
+# -- width > 0 -------------------------------------------------------------------------------------------------
+
+
+def test_destructive_tear_removes_the_gap_and_leaves_a_clean_edge():
+    pos, faces = slab()
+    w = 0.003
+    s = vertical_stroke(line((-0.03, 0.0), (0.03, 0.0), 0.002), -0.004, 0.02)
+    mesh, engine, _ = tear(pos, faces, s, width=w)
+    p, f = assert_valid(mesh, pos, faces)
+    cen = p[f].mean(axis=1)
+    top = np.abs(cen[:, 2]) < 1e-9
+    inside = top & (np.abs(cen[:, 1]) < w / 2) & (np.abs(cen[:, 0]) < 0.03)
+    assert not inside.any(), "a face inside the gap survived"
+    b = lips(mesh, faces)
+    # the hole's edge: the two long sides at y = +-w/2 and the end caps at x = +-0.03
+    on_side = np.abs(np.abs(p[b, 1]) - w / 2) <= engine.tol.snap_cap
+    on_cap = np.abs(np.abs(p[b, 0]) - 0.03) <= engine.tol.snap_cap
+    assert (on_side | on_cap).all(), "the edge of the gap is jagged"
+    assert trimesh.Trimesh(p, f, process=False).euler_number == 1
+
+
+def test_destructive_curved_tear_is_mitred_without_jags():
+    pos, faces = slab()
+    w = 0.002
+    path = curved_path(46)
+    mesh, engine, _ = tear(pos, faces, vertical_stroke(path, -0.004, 0.02), width=w)
+    p, f = assert_valid(mesh, pos, faces, new_slivers=2)  # known gap, see the strict xfail test
+    b = lips(mesh, faces)
+    # every edge vertex of the hole is w/2 from the stroke's polyline (no overlaps, no wedges), or on a cap
+    poly = np.array(path)
+    d = np.full(len(b), np.inf)
+    for a, c in zip(poly[:-1], poly[1:]):
+        ab = c - a
+        t = np.clip(((p[b, :2] - a) @ ab) / (ab @ ab), 0, 1)
+        d = np.minimum(d, np.linalg.norm(p[b, :2] - (a + t[:, None] * ab), axis=1))
+    cap = (np.linalg.norm(p[b, :2] - poly[0], axis=1) <= w / 2 + 1e-4) | \
+          (np.linalg.norm(p[b, :2] - poly[-1], axis=1) <= w / 2 + 1e-4)
+    err = np.abs(d[~cap] - w / 2)
+    # chord error of a polyline approximating the offset curve at the mitre is tiny at 2 mm steps
+    assert err.max() <= 1.5e-4, f"edge deviates {err.max():.2e} m from the w/2 offset"
+    assert trimesh.Trimesh(p, f, process=False).euler_number == 1
+
+
+# -- attributes ------------------------------------------------------------------------------------------------
+
+
+def test_new_vertices_interpolate_attributes_like_their_positions():
+    pos, faces = slab()
+    # an attribute that is a linear function of position is reproduced exactly by the interpolation
+    uv = pos[faces][:, :, :2] * 10.0 + 0.5
+    normal = np.zeros(faces.shape + (3,))
+    normal[..., 2] = 1.0
+    mesh, _, _ = tear(pos, faces, vertical_stroke(curved_path(), -0.004, 0.02),
+                      corner_attr={"uv": uv, "normal": normal})
+    faces_live = mesh.alive_faces()
+    corner_pos = mesh.vertex_pos[mesh.face_vert[faces_live]]
+    assert np.allclose(mesh.corner_attr["uv"][faces_live], corner_pos[:, :, :2] * 10.0 + 0.5, atol=1e-12)
+    n = mesh.corner_attr["normal"][faces_live]
+    assert np.allclose(np.linalg.norm(n, axis=-1), 1.0)
+
+
+def test_skin_weights_keep_four_largest_and_sum_to_one():
+    from lacero_server.mesh.tissue import _interpolate_skin
+    rng = np.random.default_rng(3)
+    m = 50
+    joints = rng.integers(0, 8, size=(m, 3, 4))
+    weights = rng.random((m, 3, 4))
+    weights /= weights.sum(-1, keepdims=True)
+    bary = rng.random((m, 3, 3))
+    bary /= bary.sum(-1, keepdims=True)
+    j_out, w_out = _interpolate_skin(joints, weights, bary)
+    assert np.allclose(w_out.sum(-1), 1.0)
+    for f in range(m):
+        for c in range(3):
+            acc = {}
+            for r in range(3):
+                for k in range(4):
+                    acc[int(joints[f, r, k])] = acc.get(int(joints[f, r, k]), 0.0) + bary[f, c, r] * weights[f, r, k]
+            top = sorted(acc.items(), key=lambda kv: -kv[1])[:4]
+            total = sum(v for _, v in top)
+            expect = {j: v / total for j, v in top if v > 0}
+            got = {int(j): float(v) for j, v in zip(j_out[f, c], w_out[f, c]) if v > 0}
+            assert got.keys() == expect.keys()
+            for j in got:
+                assert got[j] == pytest.approx(expect[j])
+
+
+def test_tear_is_deterministic():
+    pos, faces = slab()
+    s = vertical_stroke(curved_path(), -0.004, 0.02)
+    a, _, ra = tear(pos, faces, s, width=0.002)
+    b, _, rb = tear(pos, faces, s, width=0.002)
+    assert np.array_equal(a.vertex_pos[: a.vertex_count], b.vertex_pos[: b.vertex_count])
+    assert np.array_equal(a.face_vert, b.face_vert) and np.array_equal(a.face_alive, b.face_alive)
+    for x, y in zip(ra, rb):
+        assert np.array_equal(x.face_ids, y.face_ids) and np.array_equal(x.face_vert, y.face_vert)
+
+
+def test_change_records_rebuild_the_mesh_on_a_mirror():
+    """Applying the records to a copy of the input (as a client mirror does) gives the server's mesh."""
+    from lacero_protocol.change import apply_topology
+    pos, faces = slab()
+    mesh, _, records = tear(pos, faces, vertical_stroke(curved_path(), -0.004, 0.02), width=0.002)
+    vp = np.zeros((mesh.vertex_capacity, 3))
+    vp[: len(pos)] = pos
+    fv = np.zeros((mesh.face_capacity, 3), np.int32)
+    fv[: len(faces)] = faces
+    fa = np.zeros(mesh.face_capacity, bool)
+    fa[: len(faces)] = True
+    for r in records:
+        apply_topology(r, vp, fv, fa)
+    assert np.array_equal(fa, mesh.face_alive)
+    assert np.array_equal(fv[fa], mesh.face_vert[mesh.face_alive])
+    used = np.unique(fv[fa])
+    assert np.array_equal(vp[used], mesh.vertex_pos[used])
+
+
+def test_retriangulation_stays_within_the_touched_faces():
+    pos, faces = slab()
+    path = line((-0.02, 0.0), (0.02, 0.0), 0.002)
+    mesh, engine, records = tear(pos, faces, vertical_stroke(path, -0.004, 0.02))
+    removed = np.unique(np.concatenate([r.face_removed for r in records]))
+    removed = removed[removed < len(faces)]
+    c = pos[faces[removed]]
+    margin = 2 * engine.tol.snap_cap + 0.001
+    # every input face that changed touches the swept region's bounding box
+    assert (c[:, :, 0].max(1) >= -0.02 - margin).all() and (c[:, :, 0].min(1) <= 0.02 + margin).all()
+    assert ((c[:, :, 1].min(1) <= margin) & (c[:, :, 1].max(1) >= -margin)).all()
+    assert (c[:, :, 2].max(1) >= -0.004 - margin).all()
+
+
+# -- the shared models -------------------------------------------------------------------------------------------
+
+
+def shared_stroke(name, x_frac):
+    tm = trimesh.load(shared_model(name), process=False)
+    pos, faces = np.asarray(tm.vertices), np.asarray(tm.faces)
+    lo, hi = pos.min(0), pos.max(0)
+    c = (lo + hi) / 2
+    ext = (hi - lo).max()
+    # a vertical blade from the middle upward, swept side to side across the top half
+    path = [(c[0] + x_frac * ext + 0.02 * ext * math.sin(20 * z / ext), z)
+            for z in np.arange(c[2] - 0.15 * ext, c[2] + 0.15 * ext, 0.0027 * ext)]
+    samples = []
+    for x, z in path:
+        tip = np.array([x, c[1], z])
+        samples.append(BladeSample(tip, tip + np.array([0, ext, 0]), True))
+    return pos, faces, samples
+
+
+SHARED = [("bunny_3365.obj", -0.27), ("bunny_3365_closed.obj", -0.27), ("spot.obj", 0.0)]
+
+
+@pytest.mark.xfail(strict=True, reason="known gap: on meshes with edges far longer than the snap cap "
+                   "(0.0009 of the extent), a crossing just beyond the cap leaves faces under 1 degree")
+def test_no_new_slivers_where_snapping_cannot_reach():
+    pos, faces, samples = shared_stroke("bunny_3365.obj", -0.27)
+    mesh, _, _ = tear(pos, faces, samples)
+    assert_valid(mesh, pos, faces)
+
+
+@pytest.mark.parametrize("name,x_frac", SHARED)
+@pytest.mark.parametrize("width", [0.0, 0.004])
+def test_shared_models_tear_cleanly(name, x_frac, width):
+    pos, faces, samples = shared_stroke(name, x_frac)
+    mesh, engine, _ = tear(pos, faces, samples, width=width)
+    # the bunny's edges reach 86 mm, 127x the snap cap: see the strict xfail test below
+    assert_valid(mesh, pos, faces, new_slivers=max(2, mesh.face_count // 500))
+    assert engine.defects == 0
+    assert mesh.face_count != len(faces) or width == 0.0
+    assert boundary_edge_count(live(mesh)[1]) > boundary_edge_count(faces)
