@@ -1,0 +1,115 @@
+"""Each fast kernel against a slow, obvious reference written here from the definition."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lacero_server.mesh.default_tissue import slab
+from lacero_server.mesh.tissue import TissueMesh
+from lacero_server.tear.blade import step_pieces
+from lacero_server.tear.engine import BladeSample, TearEngine
+from lacero_server.tear.grid import FaceGrid
+from meshcheck import edge_counts, icosphere, live, sheet
+
+
+def test_grid_query_matches_brute_force_box_overlap():
+    rng = np.random.default_rng(1)
+    pos, faces = icosphere(3, 0.05)
+    mesh = TissueMesh(pos, faces)
+    grid = FaceGrid(mesh.vertex_pos, mesh.face_vert, mesh.face_alive, cell=0.01)
+    out = np.empty(len(faces), np.int32)
+    tri = pos[faces]
+    flo, fhi = tri.min(axis=1), tri.max(axis=1)
+    for _ in range(200):
+        c = rng.uniform(-0.06, 0.06, 3)
+        h = rng.uniform(0.0, 0.02, 3)
+        lo, hi = c - h, c + h
+        n = grid.query(mesh.vertex_pos, mesh.face_vert, mesh.face_alive, lo, hi, out)
+        expect = np.flatnonzero(np.all(fhi >= lo, axis=1) & np.all(flo <= hi, axis=1))
+        assert sorted(out[:n].tolist()) == expect.tolist()
+
+
+def reference_chords(pos, faces, plane, cons):
+    """Pure-Python definition of a width-0 cut: per face, the segment where the plane meets it, clipped to
+    the convex region. Returns a list of (p, q) segments."""
+    n, d = plane[:3], plane[3]
+    segs = []
+    for f in faces:
+        s = [float(np.dot(n, pos[v]) - d) for v in f]
+        pts = []
+        for i in range(3):
+            a, b = f[i], f[(i + 1) % 3]
+            sa, sb = s[i], s[(i + 1) % 3]
+            if sa == 0.0:
+                pts.append(pos[a])
+            elif sa * sb < 0:
+                t = sa / (sa - sb)
+                pts.append(pos[a] + t * (pos[b] - pos[a]))
+        if len(pts) != 2:
+            continue
+        p, q = pts
+        u0, u1 = 0.0, 1.0
+        for c in cons:
+            fp = float(np.dot(c[:3], p) - c[3])
+            fq = float(np.dot(c[:3], q) - c[3])
+            if fp > 0 and fq > 0:
+                u0, u1 = 1.0, 0.0
+                break
+            if fp > 0 or fq > 0:
+                u = fp / (fp - fq)
+                if fp > 0:
+                    u0 = max(u0, u)
+                else:
+                    u1 = min(u1, u)
+        if u1 > u0:
+            segs.append((p + u0 * (q - p), p + u1 * (q - p)))
+    return segs
+
+
+def point_segment_distance(x, a, b):
+    ab = b - a
+    t = np.clip(np.dot(x - a, ab) / max(np.dot(ab, ab), 1e-300), 0.0, 1.0)
+    return float(np.linalg.norm(a + t * ab - x))
+
+
+def test_one_step_tear_matches_the_reference_cut():
+    for pos, faces in (sheet(), slab()):
+        tip0 = np.array([-0.031, -0.0113, -0.003])
+        tip1 = np.array([0.027, 0.0171, -0.003])
+        up = np.array([0.0, 0.0, 0.01])
+        mesh = TissueMesh(pos, faces)
+        engine = TearEngine(mesh)
+        engine.step(BladeSample(tip0, tip0 + up, True))
+        engine.step(BladeSample(tip1, tip1 + up, True))
+        pieces = step_pieces(tip0, tip0 + up, tip1, tip1 + up, 0.0, None, engine.tol.motion, 0.0)
+        segs = reference_chords(pos, faces, pieces.planes[0], pieces.cons[0][: pieces.ncons[0]])
+        ref_len = sum(np.linalg.norm(q - p) for p, q in segs)
+        assert ref_len > 0.05
+        p, f = live(mesh)
+        uniq, count = edge_counts(f)
+        u_in, c_in = edge_counts(np.asarray(faces))
+        border_in = {tuple(e) for e in u_in[c_in == 1]}
+        new_border = [e for e in uniq[count == 1] if tuple(e) not in border_in]
+        # every new boundary edge lies on the reference cut, and the lips together are twice its length
+        tol = engine.tol.snap_cap
+        for a, b in new_border:
+            mid = 0.5 * (p[a] + p[b])
+            assert min(point_segment_distance(mid, s0, s1) for s0, s1 in segs) <= tol
+        lip_len = sum(np.linalg.norm(p[a] - p[b]) for a, b in new_border)
+        assert abs(lip_len - 2 * ref_len) <= 4 * tol
+
+
+def test_pieces_kernel_region_is_the_swept_quad():
+    tip0, end0 = np.array([0.0, 0.0, 0.0]), np.array([0.0, 0.0, 0.02])
+    tip1, end1 = np.array([0.01, 0.002, 0.0]), np.array([0.011, 0.002, 0.02])
+    p = step_pieces(tip0, end0, tip1, end1, 0.0, None, 1e-9, 0.0)
+    n, d = p.planes[0, :3], p.planes[0, 3]
+    assert abs(np.linalg.norm(n) - 1) < 1e-12
+    # the first blade lies in the plane exactly; the quad's corners are on or inside the region
+    assert abs(n @ tip0 - d) < 1e-15 and abs(n @ end0 - d) < 1e-15
+    cons = p.cons[0][: p.ncons[0]]
+    for x in (tip0, end0, tip1 - (n @ tip1 - d) * n, end1 - (n @ end1 - d) * n):
+        assert (cons[:, :3] @ x - cons[:, 3]).max() <= 1e-12
+    # a point beyond the second blade, or below the tip path, is outside
+    for x in (np.array([0.02, 0.004, 0.01]), np.array([0.005, 0.001, -0.005])):
+        assert (cons[:, :3] @ x - cons[:, 3]).max() > 0
