@@ -934,7 +934,8 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
                 cen[k] = (lv_pos[lf_v[f, 0], k] + lv_pos[lf_v[f, 1], k] + lv_pos[lf_v[f, 2], k]) / 3.0
             for b in range(nboxes):
                 sb = boxes[b, 0] * cen[0] + boxes[b, 1] * cen[1] + boxes[b, 2] * cen[2] - boxes[b, 3]
-                if abs(sb) < boxes[b, 4] and _region_violation(cen, box_cons[b], nbox_cons[b]) < 0.0:
+                # a centroid exactly on the shared cap of two boxes belongs to both (nothing rounds it out)
+                if abs(sb) < boxes[b, 4] and _region_violation(cen, box_cons[b], nbox_cons[b]) < 1e-3 * snap_base:
                     lf_alive[f] = False
                     lf_changed[f] = True
                     break
