@@ -110,14 +110,19 @@ class TissueMesh:
     def reserve_faces(self, n: int, freed: np.ndarray) -> np.ndarray:
         """Slots for ``n`` new faces: first the slots ``freed`` by the same change, then old free slots, then
         fresh ones at the end."""
-        take = [int(f) for f in freed[:n]]
+        take = freed[:n].astype(np.int32)
         k = n - len(take)
-        if k > 0 and self._free_faces:
-            m = min(k, len(self._free_faces))
-            take.extend(self._free_faces[-m:])  # the free list is kept in descending order
-        k = n - len(take)
-        take.extend(range(self.face_high, self.face_high + k))
-        return np.asarray(take, np.int32)
+        if k <= 0:
+            return take
+        extra = []
+        free = self._free_faces
+        while len(extra) < k and free:
+            f = free.pop()
+            if not self.face_alive[f] and f not in extra:
+                extra.append(f)
+        k -= len(extra)
+        return np.concatenate([take, np.asarray(extra, np.int32),
+                               np.arange(self.face_high, self.face_high + k, dtype=np.int32)])
 
     # -- change --------------------------------------------------------------------------------------------
 
@@ -137,13 +142,11 @@ class TissueMesh:
         for name, values in new_attr.items():
             self.corner_attr[name][record.face_ids] = values
         self.vertex_count = max(self.vertex_count, nv)
-        # free-list bookkeeping: removed slots not rewritten become free; written slots leave the free list
-        written = set(record.face_ids.tolist())
-        free = set(self._free_faces)
-        free.update(int(f) for f in record.face_removed if int(f) not in written)
-        free.difference_update(written)
         self.face_high = max(self.face_high, nf)
-        self._free_faces = sorted(free, reverse=True)
+        # removed slots that were not written again become free; a free slot written later is skipped lazily
+        freed = record.face_removed[~self.face_alive[record.face_removed]]
+        if len(freed):
+            self._free_faces.extend(freed.tolist())
         self.version = record.version
 
     # -- views ---------------------------------------------------------------------------------------------

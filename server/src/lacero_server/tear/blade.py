@@ -23,20 +23,29 @@ from numba import njit
 MAX_CONSTRAINTS = 6
 
 
-def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate v by the unit quaternion q = (x, y, z, w)."""
-    x, y, z, w = q
-    u = np.array([x, y, z])
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+def quat_rotate(q, v) -> tuple[float, float, float]:
+    """Rotate v by the unit quaternion q = (x, y, z, w): v + 2w (u x v) + 2 u x (u x v), with u = (x, y, z).
+
+    Plain float arithmetic: on 3-vectors numpy's call overhead would cost more than the math."""
+    x, y, z, w = (float(c) for c in q)
+    vx, vy, vz = (float(c) for c in v)
+    tx = 2.0 * (y * vz - z * vy)
+    ty = 2.0 * (z * vx - x * vz)
+    tz = 2.0 * (x * vy - y * vx)
+    return (vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz), vz + w * tz + (x * ty - y * tx))
 
 
 def blade_segment(p, q, blade_length: float) -> tuple[np.ndarray, np.ndarray]:
-    """Tip and end of the blade for pose (p, q): the end is p + R(q) (0, blade_length, 0)."""
-    p = np.asarray(p, np.float64)
-    q = np.asarray(q, np.float64)
-    q = q / np.linalg.norm(q)
-    return p, p + quat_rotate(q, np.array([0.0, blade_length, 0.0]))
+    """Tip and end of the blade for pose (p, q): the end is p + R(q) (0, blade_length, 0).
+
+    q need not be unit length; it is normalised here (a zero quaternion is rejected at the edges)."""
+    qx, qy, qz, qw = (float(c) for c in q)
+    scale = max(abs(qx), abs(qy), abs(qz), abs(qw))
+    qx, qy, qz, qw = qx / scale, qy / scale, qz / scale, qw / scale
+    n = (qx * qx + qy * qy + qz * qz + qw * qw) ** 0.5
+    r = quat_rotate((qx / n, qy / n, qz / n, qw / n), (0.0, blade_length, 0.0))
+    px, py, pz = (float(c) for c in p)
+    return np.array((px, py, pz)), np.array((px + r[0], py + r[1], pz + r[2]))
 
 
 @njit(cache=True, nogil=True)
@@ -276,23 +285,33 @@ class StepPieces:
 _NO_PREV = BoxEnd(np.zeros(4), np.zeros(4), np.zeros(4), np.zeros(4), np.zeros((2, 3)))
 
 
+class PieceBuffers:
+    """Preallocated outputs of :func:`pieces_kernel`, reused from step to step."""
+
+    def __init__(self):
+        self.planes = np.zeros((5, 4))
+        self.cons = np.zeros((5, MAX_CONSTRAINTS, 4))
+        self.ncons = np.zeros(5, np.int64)
+        self.boxes = np.zeros((2, 5))
+        self.box_cons = np.zeros((2, MAX_CONSTRAINTS, 4))
+        self.nbox_cons = np.zeros(2, np.int64)
+        self.lo, self.hi, self.normal, self.motion = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+
+
 def step_pieces(tip0, end0, tip1, end1, width: float, prev: BoxEnd | None, motion_tol: float,
-                margin: float) -> StepPieces | None:
-    """Cut pieces of the step between two active blade samples; None when the blade swept nothing."""
-    planes = np.zeros((5, 4))
-    cons = np.zeros((5, MAX_CONSTRAINTS, 4))
-    ncons = np.zeros(5, np.int64)
-    boxes = np.zeros((2, 5))
-    box_cons = np.zeros((2, MAX_CONSTRAINTS, 4))
-    nbox_cons = np.zeros(2, np.int64)
-    lo, hi, normal, motion = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
-    nxt = BoxEnd(np.empty(4), np.empty(4), np.empty(4), np.empty(4), np.empty((2, 3)))
+                margin: float, buffers: PieceBuffers | None = None) -> StepPieces | None:
+    """Cut pieces of the step between two active blade samples; None when the blade swept nothing.
+
+    The returned arrays are views into ``buffers`` (fresh ones if not given): valid until the next call."""
+    b = buffers or PieceBuffers()
+    nxt = BoxEnd(np.empty(4), np.empty(4), np.empty(4), np.empty(4), np.empty((2, 3))) if width > 0 else _NO_PREV
     p = prev or _NO_PREV
     npieces, nboxes = pieces_kernel(
         tip0, end0, tip1, end1, float(width), prev is not None, p.plane, p.tip_con, p.end_con, p.cap_con,
-        p.corners, motion_tol, margin, planes, cons, ncons, boxes, box_cons, nbox_cons, lo, hi, normal, motion,
-        nxt.plane, nxt.tip_con, nxt.end_con, nxt.cap_con, nxt.corners)
+        p.corners, motion_tol, margin, b.planes, b.cons, b.ncons, b.boxes, b.box_cons, b.nbox_cons, b.lo, b.hi,
+        b.normal, b.motion, nxt.plane, nxt.tip_con, nxt.end_con, nxt.cap_con, nxt.corners)
     if npieces == 0:
         return None
-    return StepPieces(planes[:npieces], cons[:npieces], ncons[:npieces], boxes[:nboxes], box_cons[:nboxes],
-                      nbox_cons[:nboxes], lo, hi, nxt if width > 0 else None, normal, motion)
+    return StepPieces(b.planes[:npieces], b.cons[:npieces], b.ncons[:npieces], b.boxes[:nboxes],
+                      b.box_cons[:nboxes], b.nbox_cons[:nboxes], b.lo, b.hi, nxt if width > 0 else None,
+                      b.normal, b.motion)

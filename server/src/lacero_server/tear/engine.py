@@ -19,7 +19,7 @@ from lacero_protocol.change import ChangeRecord
 from ..mesh.tissue import TissueMesh
 from ..tolerances import Tolerances
 from . import kernels
-from .blade import BoxEnd, StepPieces, step_pieces
+from .blade import BoxEnd, PieceBuffers, StepPieces, step_pieces
 from .grid import FaceGrid
 
 log = logging.getLogger(__name__)
@@ -62,16 +62,16 @@ class TearEngine:
                              cell=max(2.0 * float(np.median(edge)), self.tol.extent / 512.0))
         self._vmap = np.full(mesh.vertex_capacity, -1, np.int32)
         self._cand = np.empty(1024, np.int32)
-        self._out_cap = 256
-        self._alloc_out(self._out_cap)
+        self._out_cap = 0
+        self._alloc_out(4096)
         self._prev: BladeSample | None = None
         self._box_end: BoxEnd | None = None
         self.stroke = -1
         self._stroke_len = 0.0
-        # lips of width-0 tears, for the opening: vertex slot -> direction away from the other lip
-        self.lip_dir = np.zeros((mesh.vertex_capacity, 3))
-        self.lip_stroke = np.full(mesh.vertex_capacity, -1, np.int64)
-        self.lip_u = np.zeros(mesh.vertex_capacity)
+        self._pieces = PieceBuffers()
+        # lips of width-0 tears, for the opening: chunks of (vertex slots, direction away from the other lip,
+        # stroke, arc length along the stroke); later chunks win for a vertex torn again
+        self._lips: list[tuple[np.ndarray, np.ndarray, int, np.ndarray]] = []
         self.defects = 0
 
     def _alloc_out(self, cap: int) -> None:
@@ -103,7 +103,7 @@ class TearEngine:
             return StepResult(ChangeRecord.empty(self.mesh.version), 0)
         margin = 2.0 * self.tol.snap_cap + 1e-9 * self.tol.extent
         pieces = step_pieces(prev.tip, prev.end, sample.tip, sample.end, self.width, self._box_end,
-                             self.tol.motion, margin)
+                             self.tol.motion, margin, self._pieces)
         if pieces is None:
             self._prev = prev  # a blade that did not move: keep tearing from where it was
             return StepResult(ChangeRecord.empty(self.mesh.version), 0)
@@ -129,20 +129,22 @@ class TearEngine:
             return StepResult(ChangeRecord.empty(m.version), 0)
         if len(self._vmap) < m.vertex_capacity:
             self._vmap = np.full(m.vertex_capacity, -1, np.int32)
-        need = max(self._out_cap, 8 * len(cand) + 64)
-        if need > self._out_cap:
-            self._alloc_out(need)
+        # Buffers are sized for this step (the kernel sizes its local mesh like them) and doubled on overflow.
+        need = 8 * len(cand) + 64
         tol = self.tol
         while True:
+            if need > self._out_cap:
+                self._alloc_out(need)
             kernels.plan_step(m.vertex_pos, m.face_vert, cand, pieces.planes, pieces.cons, pieces.ncons,
                               pieces.boxes, pieces.box_cons, pieces.nbox_cons, len(pieces.boxes),
                               tol.snap_base, tol.snap_rel, tol.snap_cap, tol.plane, self._vmap,
-                              self._out_vpos, self._out_fvert, self._out_froot, self._out_fbary,
-                              self._out_removed, self._out_lip_v, self._out_lip_dir, self._counts)
+                              self._out_vpos[:need], self._out_fvert[: 4 * need], self._out_froot[: 4 * need],
+                              self._out_fbary[: 4 * need], self._out_removed[: 4 * need],
+                              self._out_lip_v[: 2 * need], self._out_lip_dir[: 2 * need], self._counts)
             status = int(self._counts[kernels.STATUS])
             if status == kernels.OK:
                 break
-            self._alloc_out(2 * self._out_cap)
+            need *= 2
         c = self._counts
         nnew, nout, nrem, nlip = (int(c[kernels.N_NEW_VERTICES]), int(c[kernels.N_FACES_OUT]),
                                   int(c[kernels.N_REMOVED]), int(c[kernels.N_LIPS]))
@@ -174,22 +176,32 @@ class TearEngine:
     def _record_lips(self, nlip: int, vids: np.ndarray, prev: BladeSample, pieces: StepPieces, u0: float):
         lv = self._out_lip_v[:nlip]
         slots = np.where(lv >= 0, lv, vids[np.maximum(-lv - 1, 0)] if len(vids) else lv)
-        cap = self.mesh.vertex_capacity
-        if len(self.lip_dir) < cap:
-            for name, fill in (("lip_dir", 0.0), ("lip_stroke", -1), ("lip_u", 0.0)):
-                old = getattr(self, name)
-                new = np.full((cap,) + old.shape[1:], fill, old.dtype)
-                new[: len(old)] = old
-                setattr(self, name, new)
-        self.lip_dir[slots] = self._out_lip_dir[:nlip]
-        self.lip_stroke[slots] = self.stroke
         mid = 0.5 * (prev.tip + prev.end)
-        step_len = float(np.linalg.norm(pieces.motion))
-        if step_len > 0:
-            along = (self.mesh.vertex_pos[slots] - mid) @ (pieces.motion / step_len)
-            self.lip_u[slots] = u0 + np.clip(along, 0.0, step_len)
-        else:
-            self.lip_u[slots] = u0
+        motion = pieces.motion.copy()
+        self._lips.append((slots, self._out_lip_dir[:nlip].copy(), self.stroke, (mid, motion, u0)))
+
+    def lips(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every lip vertex of the width-0 tears so far: (slots, direction away from the other lip (n, 3),
+        stroke index, arc length along the stroke), the latest entry for a vertex torn more than once."""
+        if not self._lips:
+            return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0)
+        slots = np.concatenate([c[0] for c in self._lips])
+        dirs = np.concatenate([c[1] for c in self._lips])
+        stroke = np.concatenate([np.full(len(c[0]), c[2]) for c in self._lips])
+        u = []
+        for c_slots, _, _, (mid, motion, u0) in self._lips:
+            step_len = float(np.linalg.norm(motion))
+            if step_len > 0:
+                along = (self.mesh.vertex_pos[c_slots] - mid) @ (motion / step_len)
+                u.append(u0 + np.clip(along, 0.0, step_len))
+            else:
+                u.append(np.full(len(c_slots), u0))
+        u = np.concatenate(u)
+        # keep the last entry per vertex
+        rev = slots[::-1]
+        _, first = np.unique(rev, return_index=True)
+        keep = len(slots) - 1 - first
+        return slots[keep], dirs[keep], stroke[keep], u[keep]
 
     def open(self, distance: float) -> None:
         """Push the lips of every width-0 stroke apart by up to ``distance`` each, tapering to zero at the
@@ -198,16 +210,16 @@ class TearEngine:
             raise ValueError(f"opening distance must be a finite number >= 0, got {distance!r}")
         if distance == 0.0:
             return
-        n = self.mesh.vertex_count
-        strokes = self.lip_stroke[:n]
-        for s in np.unique(strokes[strokes >= 0]):
+        slots, dirs, strokes, u = self.lips()
+        offsets = np.zeros((len(slots), 3))
+        for s in np.unique(strokes):
             idx = np.flatnonzero(strokes == s)
-            u = self.lip_u[idx]
-            span = u.max() - u.min()
+            span = u[idx].max() - u[idx].min()
             if span <= 0:
                 continue
-            f = np.sin(np.pi * (u - u.min()) / span)
-            self.mesh.vertex_pos[idx] += distance * f[:, None] * self.lip_dir[idx]
+            f = np.sin(np.pi * (u[idx] - u[idx].min()) / span)
+            offsets[idx] = distance * f[:, None] * dirs[idx]
+        self.mesh.vertex_pos[slots] += offsets
 
 
 def timed_steps(engine: TearEngine, samples) -> list[float]:

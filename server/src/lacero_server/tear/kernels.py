@@ -660,6 +660,18 @@ def _improve_angles(lv_pos, lf_v, lf_alive, lf_root, lf_bary, lf_changed, cnt, c
     bb = np.empty(3)
     bv = np.empty(3)
     ba = np.empty(3)
+    nb, nnb = _cut_neighbours(cut, ncut, cnt[0])
+    # changed faces chained per root, so a face's partner across an edge is looked for among a few faces
+    nroot = 0
+    for f in range(nlf):
+        if lf_root[f] + 1 > nroot:
+            nroot = lf_root[f] + 1
+    head = np.full(nroot, -1, np.int64)
+    nxt = np.full(nlf, -1, np.int64)
+    for f in range(nlf):
+        if lf_alive[f] and lf_changed[f]:
+            nxt[f] = head[lf_root[f]]
+            head[lf_root[f]] = f
     for _ in range(passes):
         flipped = 0
         for f in range(nlf):
@@ -669,23 +681,38 @@ def _improve_angles(lv_pos, lf_v, lf_alive, lf_root, lf_bary, lf_changed, cnt, c
                 u = lf_v[f, i]
                 v = lf_v[f, (i + 1) % 3]
                 a = lf_v[f, (i + 2) % 3]
-                if _is_cut(cut, ncut, u, v):
-                    continue
                 g = -1
                 jg = -1
-                for h in range(nlf):
-                    if h == f or not lf_alive[h] or not lf_changed[h] or lf_root[h] != lf_root[f]:
-                        continue
-                    for j in range(3):
-                        if lf_v[h, j] == v and lf_v[h, (j + 1) % 3] == u:
-                            g = h
-                            jg = j
-                    if g >= 0:
-                        break
+                h = head[lf_root[f]]
+                while h >= 0:
+                    if h != f:
+                        for j in range(3):
+                            if lf_v[h, j] == v and lf_v[h, (j + 1) % 3] == u:
+                                g = h
+                                jg = j
+                        if g >= 0:
+                            break
+                    h = nxt[h]
+                if g < 0:
+                    continue
+                if _is_cut_nb(nb, nnb, cut, ncut, u, v):
+                    continue
                 if g < 0:
                     continue
                 b = lf_v[g, (jg + 2) % 3]
-                if a == b or _has_edge(lf_v, lf_alive, nlf, a, b):
+                if a == b:
+                    continue
+                # the new edge must not exist yet; within one root's faces is where it could
+                dup = False
+                h = head[lf_root[f]]
+                while h >= 0:
+                    if _face_edge_slot(lf_v, h, a, b) >= 0:
+                        dup = True
+                        break
+                    h = nxt[h]
+                # (outside this root the edge cannot exist: a and b would both lie on the root's border,
+                # and then the quad is not strictly convex, which the test below rejects)
+                if dup:
                     continue
                 pu = lv_pos[u]
                 pv = lv_pos[v]
@@ -736,6 +763,38 @@ def _is_cut(cut, ncut, a, b):
     return False
 
 
+_CUT_NB = 8
+
+
+@njit(cache=True, nogil=True)
+def _cut_neighbours(cut, ncut, nlv):
+    """Per vertex, up to _CUT_NB vertices it shares a cut edge with (count -1 where that overflowed)."""
+    nb = np.empty((nlv, _CUT_NB), np.int64)
+    nnb = np.zeros(nlv, np.int64)
+    for k in range(ncut):
+        for e in range(2):
+            a = cut[k, e]
+            b = cut[k, 1 - e]
+            if nnb[a] < 0:
+                continue
+            if nnb[a] >= _CUT_NB:
+                nnb[a] = -1
+                continue
+            nb[a, nnb[a]] = b
+            nnb[a] += 1
+    return nb, nnb
+
+
+@njit(cache=True, nogil=True)
+def _is_cut_nb(nb, nnb, cut, ncut, a, b):
+    if nnb[a] < 0:
+        return _is_cut(cut, ncut, a, b)
+    for i in range(nnb[a]):
+        if nb[a, i] == b:
+            return True
+    return False
+
+
 @njit(cache=True, nogil=True)
 def _find(parent, i):
     while parent[i] != i:
@@ -754,6 +813,28 @@ def _split_fans(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, cut, ncut, pla
     for k in range(ncut):
         on_cut[cut[k, 0]] = True
         on_cut[cut[k, 1]] = True
+    nb, nnb = _cut_neighbours(cut, ncut, nlv)
+    # faces around each cut vertex, gathered in one pass over the faces
+    nfan = np.zeros(nlv, np.int64)
+    for f in range(nlf):
+        if lf_alive[f]:
+            for i in range(3):
+                if on_cut[lf_v[f, i]]:
+                    nfan[lf_v[f, i]] += 1
+    start = np.zeros(nlv + 1, np.int64)
+    for v in range(nlv):
+        start[v + 1] = start[v] + nfan[v]
+    fill = start[:nlv].copy()
+    fan_all = np.empty(start[nlv], np.int64)
+    corner_all = np.empty(start[nlv], np.int64)
+    for f in range(nlf):
+        if lf_alive[f]:
+            for i in range(3):
+                v = lf_v[f, i]
+                if on_cut[v]:
+                    fan_all[fill[v]] = f
+                    corner_all[fill[v]] = i
+                    fill[v] += 1
     fan = np.empty(nlf, np.int64)
     parent = np.empty(nlf, np.int64)
     corner = np.empty(nlf, np.int64)
@@ -762,15 +843,10 @@ def _split_fans(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, cut, ncut, pla
         if not on_cut[v]:
             continue
         nf = 0
-        for f in range(nlf):
-            if not lf_alive[f]:
-                continue
-            for i in range(3):
-                if lf_v[f, i] == v:
-                    fan[nf] = f
-                    corner[nf] = i
-                    nf += 1
-                    break
+        for q in range(start[v], start[v + 1]):
+            fan[nf] = fan_all[q]
+            corner[nf] = corner_all[q]
+            nf += 1
         for i in range(nf):
             parent[i] = i
         # join faces across shared, uncut edges at v
@@ -779,7 +855,7 @@ def _split_fans(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, cut, ncut, pla
             ci = corner[i]
             for side in range(2):
                 w = lf_v[fi, (ci + 1 + side) % 3]
-                if _is_cut(cut, ncut, v, w):
+                if _is_cut_nb(nb, nnb, cut, ncut, v, w):
                     continue
                 for j in range(i + 1, nf):
                     fj = fan[j]
@@ -857,7 +933,8 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
         boxes: float64 (B, 5) slab of each removal box (n, d, half width); box_cons, nbox_cons: as cons.
         nboxes: number of removal boxes (0 for a width-0 tear, which splits vertices along the cut).
         vmap: int32 (V,) scratch, all -1 on entry and on return.
-        out_*: output buffers. New vertices are referred to as -(k + 1) in ``out_fvert``.
+        out_*: output buffers, sized by the caller for this step (the local mesh is sized like them, so
+            oversized buffers cost time). New vertices are referred to as -(k + 1) in ``out_fvert``.
         counts: int64 (N_COUNTS,) filled with the counts and the status.
 
     Face slots in ``out_removed`` are the candidates that no longer exist as they were; ``out_fvert`` rows are
@@ -866,6 +943,44 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
     """
     for k in range(N_COUNTS):
         counts[k] = 0
+    # Keep only the candidates a piece's plane passes through (or near: snapping reaches 2 snap caps) and,
+    # for a destructive tear, those inside a box's slab. Everything the step can change is among them: the
+    # faces around any vertex on a cut have that vertex near the plane.
+    near = 2.0 * snap_cap + snap_plane
+    keep = np.empty(cand.shape[0], np.int64)
+    nk = 0
+    for ci in range(cand.shape[0]):
+        f = cand[ci]
+        hit = False
+        for p in range(planes.shape[0]):
+            lo = 1e300
+            hi = -1e300
+            for i in range(3):
+                v = face_vert[f, i]
+                sv = planes[p, 0] * vertex_pos[v, 0] + planes[p, 1] * vertex_pos[v, 1] + \
+                    planes[p, 2] * vertex_pos[v, 2] - planes[p, 3]
+                lo = min(lo, sv)
+                hi = max(hi, sv)
+            if lo <= near and hi >= -near:
+                hit = True
+                break
+        if not hit:
+            for b in range(nboxes):
+                lo = 1e300
+                hi = -1e300
+                for i in range(3):
+                    v = face_vert[f, i]
+                    sv = boxes[b, 0] * vertex_pos[v, 0] + boxes[b, 1] * vertex_pos[v, 1] + \
+                        boxes[b, 2] * vertex_pos[v, 2] - boxes[b, 3]
+                    lo = min(lo, sv)
+                    hi = max(hi, sv)
+                if lo <= boxes[b, 4] + near and hi >= -boxes[b, 4] - near:
+                    hit = True
+                    break
+        if hit:
+            keep[nk] = f
+            nk += 1
+    cand = keep[:nk]
     nc = cand.shape[0]
     lvc = 3 * nc + out_vpos.shape[0]
     lfc = out_fvert.shape[0]
@@ -876,7 +991,7 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
     lf_alive = np.zeros(lfc, np.bool_)
     lf_root = np.empty(lfc, np.int64)
     lf_tag = np.empty(lfc, np.int64)
-    lf_bary = np.zeros((lfc, 3, 3))
+    lf_bary = np.empty((lfc, 3, 3))  # rows are written whole when a face is made
     lf_changed = np.zeros(lfc, np.bool_)
     cnt = np.zeros(2, np.int64)
     if nc > lfc:
@@ -896,7 +1011,8 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
                 for k in range(3):
                     lv_pos[lv, k] = vertex_pos[g, k]
             lf_v[ci, i] = lv
-            lf_bary[ci, i, i] = 1.0
+            for k in range(3):
+                lf_bary[ci, i, k] = 1.0 if k == i else 0.0
         lf_alive[ci] = True
         lf_root[ci] = ci
         lf_changed[ci] = False
