@@ -919,6 +919,19 @@ def _split_fans(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, cut, ncut, pla
 
 
 @njit(cache=True, nogil=True)
+def _face_plane_range(vertex_pos, face_vert, f, plane):
+    """Smallest and largest signed distance of face f's corners to the plane (n, d)."""
+    lo = 1e300
+    hi = -1e300
+    for i in range(3):
+        v = face_vert[f, i]
+        sv = plane[0] * vertex_pos[v, 0] + plane[1] * vertex_pos[v, 1] + plane[2] * vertex_pos[v, 2] - plane[3]
+        lo = min(lo, sv)
+        hi = max(hi, sv)
+    return lo, hi
+
+
+@njit(cache=True, nogil=True)
 def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons, nbox_cons, nboxes,
               snap_base, snap_rel, snap_cap, snap_plane, vmap,
               out_vpos, out_fvert, out_froot, out_fbary, out_removed, out_lip_v, out_lip_dir, counts):
@@ -953,27 +966,13 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
         f = cand[ci]
         hit = False
         for p in range(planes.shape[0]):
-            lo = 1e300
-            hi = -1e300
-            for i in range(3):
-                v = face_vert[f, i]
-                sv = planes[p, 0] * vertex_pos[v, 0] + planes[p, 1] * vertex_pos[v, 1] + \
-                    planes[p, 2] * vertex_pos[v, 2] - planes[p, 3]
-                lo = min(lo, sv)
-                hi = max(hi, sv)
+            lo, hi = _face_plane_range(vertex_pos, face_vert, f, planes[p])
             if lo <= near and hi >= -near:
                 hit = True
                 break
         if not hit:
             for b in range(nboxes):
-                lo = 1e300
-                hi = -1e300
-                for i in range(3):
-                    v = face_vert[f, i]
-                    sv = boxes[b, 0] * vertex_pos[v, 0] + boxes[b, 1] * vertex_pos[v, 1] + \
-                        boxes[b, 2] * vertex_pos[v, 2] - boxes[b, 3]
-                    lo = min(lo, sv)
-                    hi = max(hi, sv)
+                lo, hi = _face_plane_range(vertex_pos, face_vert, f, boxes[b])
                 if lo <= boxes[b, 4] + near and hi >= -boxes[b, 4] - near:
                     hit = True
                     break
