@@ -57,7 +57,7 @@ $(SETUP_STAMP): $(UV_STAMP) uv.lock $(PYPROJECTS)
 	@touch $@
 
 demo: setup
-	$(VENV)/bin/lacero-server demo
+	$(VENV)/bin/lacero-sim demo
 
 test: setup
 	$(VENV)/bin/python -m pytest $(PYTEST_ARGS)

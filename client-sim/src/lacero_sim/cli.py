@@ -1,23 +1,231 @@
-"""Command-line entry point for ``lacero-sim`` (placeholder)."""
+"""``lacero-sim``: a simulated headset that replays recorded gestures against a Lacero server.
+
+Commands:
+    replay GESTURE [--session ID] [--mesh PATH] [--width W] [--speed X] [--json] [zenoh flags]
+    demo [--out-dir DIR]   start a server, replay the curved incision on the default tissue, show the result
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
 import sys
+import time
+import uuid
+from pathlib import Path
+
+EXIT_BAD_INPUT = 2
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="lacero-sim",
-        description="Simulated VR client for a Lacero server.",
-    )
-    parser.parse_args(argv)
-    print(
-        "lacero-sim: the networked client is not built yet (see issue 4)",
-        file=sys.stderr,
-    )
-    return 2
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
+
+
+def _positive(name):
+    def parse(text):
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+        if not (v > 0 and v < float("inf")):
+            raise argparse.ArgumentTypeError(f"{name} must be a finite number > 0, got {text!r}")
+        return v
+    return parse
+
+
+def _nonneg(name):
+    def parse(text):
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+        if not (v >= 0 and v < float("inf")):
+            raise argparse.ArgumentTypeError(f"{name} must be a finite number >= 0, got {text!r}")
+        return v
+    return parse
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from lacero_protocol.zconf import DEFAULT_ENDPOINT, add_zenoh_arguments
+
+    p = _Parser(prog="lacero-sim", description="Lacero simulated headset: replays recorded gestures.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    r = sub.add_parser("replay", help="replay a gesture against a server and check the mirror")
+    r.add_argument("gesture", help="gesture file (JSON Lines), or the name of a shipped one: "
+                   "straight, curved, zigzag, stop_and_go, long")
+    r.add_argument("--session", default="default", help="session id (default 'default')")
+    r.add_argument("--client", default=None, help="client id (default: a random one)")
+    r.add_argument("--mesh", default=None, help="mesh file the server should load (default: built-in tissue)")
+    r.add_argument("--width", type=_nonneg("--width"), default=0.0, help="tear width in metres (default 0)")
+    r.add_argument("--speed", type=_positive("--speed"), default=1.0, help="replay speed factor (default 1)")
+    r.add_argument("--join-timeout", type=_positive("--join-timeout"), default=30.0,
+                   help="seconds to keep retrying the join (default 30)")
+    r.add_argument("--out", type=Path, help="write the mirror as an OBJ file at the end")
+    r.add_argument("--json", action="store_true", help="print the report as one JSON object, last line")
+    add_zenoh_arguments(r)
+    r.set_defaults(connect_default=[DEFAULT_ENDPOINT])
+
+    d = sub.add_parser("demo", help="start a server and replay the curved incision against it")
+    d.add_argument("--out-dir", type=Path, default=Path("out"), help="where the torn mesh goes (default out/)")
+    d.add_argument("--gesture", default="curved", help="shipped gesture or file (default curved)")
+    d.add_argument("--width", type=_nonneg("--width"), default=0.002, help="tear width (default 0.002 m)")
+    return p
+
+
+def _open_zenoh(args):
+    import zenoh
+
+    from lacero_protocol.zconf import config_entries
+
+    conf = zenoh.Config.from_file(str(args.config)) if args.config else zenoh.Config()
+    if not args.connect and not args.listen:
+        args.connect = list(getattr(args, "connect_default", []))
+    for key, value in config_entries(args):
+        conf.insert_json5(key, value)
+    return zenoh.open(conf)
+
+
+def _load_gesture(name: str):
+    from lacero_protocol.gesture import load
+
+    from . import gestures
+    if name in gestures.GESTURES:
+        return load(gestures.path(name))
+    return load(name)
+
+
+def run_replay(args) -> tuple[int, dict | None]:
+    from lacero_protocol.gesture import GestureError
+    from lacero_protocol.mirror import Mirror
+
+    from .client import LaceroClient, ServerError
+    from .replay import failed, replay
+
+    try:
+        gesture = _load_gesture(args.gesture)
+        if gesture.tool.kind != "scalpel":
+            raise GestureError(f"{args.gesture}:1: replay needs a scalpel gesture, got {gesture.tool.kind!r}")
+        client_id = args.client or f"sim-{uuid.uuid4().hex[:8]}"
+        from lacero_protocol.keys import check_id
+        check_id(args.session, "--session")
+        check_id(client_id, "--client")
+    except (GestureError, ValueError) as exc:
+        print(f"lacero-sim replay: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT, None
+    try:
+        zsession = _open_zenoh(args)
+    except Exception as exc:
+        print(f"lacero-sim replay: cannot open the zenoh session: {exc}", file=sys.stderr)
+        return 1, None
+    with zsession:
+        client = LaceroClient(zsession, args.session, client_id)
+        try:
+            client.join(args.mesh, args.width, gesture.tool.blade_length, wait=args.join_timeout)
+            mirror = Mirror(client.snapshot())
+            replayer, report = replay(client, gesture, mirror, speed=args.speed)
+        except (ServerError, TimeoutError) as exc:
+            print(f"lacero-sim replay: {exc}", file=sys.stderr)
+            client.close()
+            return 1, None
+        if args.out:
+            replayer.mirror.write_obj(args.out)
+            report["out"] = str(args.out)
+        client.close()
+    return (1 if failed(report) else 0), report
+
+
+def print_report(report: dict) -> None:
+    lat = report["latency_ms"]
+    print(f"replayed {report['poses']} poses ({report['active_poses']} active) on session {report['session']}: "
+          f"{report['deltas']} deltas applied, latency p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms, "
+          f"max {lat['max']:.2f} ms; {report['bytes_up']} B up, {report['bytes_down']} B down; "
+          f"{report['mismatches']} digest mismatches, {report['missing']} missing, {report['resyncs']} resyncs")
+
+
+def cmd_replay(args) -> int:
+    code, report = run_replay(args)
+    if report is not None:
+        if args.json:
+            print(json.dumps(report))
+        else:
+            print_report(report)
+    return code
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def cmd_demo(args) -> int:
+    """Start ``lacero-server serve`` on a free loopback port, replay against it, stop it."""
+    exe = Path(sys.executable).with_name("lacero-server")
+    if not exe.exists():
+        print(f"lacero-sim demo: {exe} not found (run 'make setup')", file=sys.stderr)
+        return 1
+    args.out_dir.mkdir(parents=True, exist_ok=True)
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    print(f"starting lacero-server on {endpoint} (peer to peer, loopback, no router) ...", flush=True)
+    log_path = args.out_dir / "demo_server.log"
+    t0 = time.perf_counter()
+    with open(log_path, "w") as log_file:
+        server = subprocess.Popen([str(exe), "serve", "-l", endpoint, "--idle-timeout", "60"],
+                                  stdout=log_file, stderr=subprocess.STDOUT)
+        try:
+            ns = argparse.Namespace(gesture=args.gesture, session="demo", client="headset-1", mesh=None,
+                                    width=args.width, speed=1.0, join_timeout=60.0,
+                                    out=args.out_dir / "demo_torn.obj", json=False, mode="peer",
+                                    connect=[endpoint], listen=None, config=None, multicast_scouting=False,
+                                    _listen_default=[])
+            code, report = run_replay(ns)
+        finally:
+            server.send_signal(signal.SIGTERM)
+            try:
+                server.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                server.kill()
+                server.wait()
+    if report is None:
+        print(f"the replay failed; the server's log is in {log_path}", file=sys.stderr)
+        return code or 1
+    (args.out_dir / "demo_report.json").write_text(json.dumps(report, indent=1) + "\n")
+    lat = report["latency_ms"]
+    print("\n".join([
+        "Lacero networked demo: a simulated headset tears the built-in tissue through a server",
+        f"  tissue    built-in slab of skin, 12 x 8 x 1.5 cm (the server generates it; no mesh file)",
+        f"  gesture   '{args.gesture}' replayed at its recorded 90 Hz: {report['poses']} poses, "
+        f"{report['active_poses']} active, width {args.width * 1000:.1f} mm",
+        f"  deltas    {report['deltas']} applied to the headset's mirror, each proven equal to the server's "
+        f"state by its digest: {report['mismatches']} mismatches, {report['missing']} missing, "
+        f"{report['resyncs']} resyncs",
+        f"  latency   pose sent -> delta applied: p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms, "
+        f"max {lat['max']:.2f} ms (a 90 Hz frame is 11.1 ms)",
+        f"  traffic   {report['bytes_up']} bytes up, {report['bytes_down']} bytes down "
+        f"(snapshot included)",
+        f"  result    mirror has {report['faces']} faces, {report['vertices']} vertex slots, digest {report['digest']}",
+        f"  wrote     {report['out']} (open it in any mesh viewer), {args.out_dir / 'demo_report.json'}, "
+        f"{log_path}",
+        f"  done in {time.perf_counter() - t0:.1f} s; the server has stopped",
+    ]))
+    return code
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if args.command == "replay":
+        return cmd_replay(args)
+    if args.command == "demo":
+        return cmd_demo(args)
+    return EXIT_BAD_INPUT
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(main())

@@ -1,6 +1,8 @@
 """``lacero-server``: the Lacero server's command line.
 
 Commands:
+    serve [-l ENDPOINT] [--mesh-root DIR] ...
+        serve tissue sessions over Zenoh (see protocol/PROTOCOL.md).
     tear MESH GESTURE --width W --out OUT --report REPORT.json [--open DIST]
         tear a mesh file offline along a recorded gesture (no network).
     demo [--out-dir DIR]
@@ -54,6 +56,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="push the lips of a width-0 tear apart by up to DIST each (default 0)")
     t.add_argument("--out", type=Path, required=True, help="torn mesh, written in the format of its suffix")
     t.add_argument("--report", type=Path, help="timing and size report (JSON)")
+
+    sv = sub.add_parser("serve", help="serve tissue sessions over Zenoh")
+    from lacero_protocol.zconf import DEFAULT_ENDPOINT, add_zenoh_arguments
+    add_zenoh_arguments(sv, listen_default=[DEFAULT_ENDPOINT])
+    sv.add_argument("--mesh-root", action="append", type=Path, metavar="DIR",
+                    help="folder whose meshes clients may open (repeatable; default: the working folder)")
+    sv.add_argument("--max-sessions", type=int, default=64, help="sessions per server (default 64)")
+    sv.add_argument("--max-vertices", type=int, default=500_000, help="vertices per session (default 500000)")
+    sv.add_argument("--idle-timeout", type=_finite_nonneg("--idle-timeout"), default=600.0,
+                    help="seconds after which an idle session expires (default 600)")
+    sv.add_argument("--max-message-bytes", type=int, default=1 << 20,
+                    help="size cap of an incoming message (default 1 MiB)")
+    sv.add_argument("--run-for", type=_finite_nonneg("--run-for"), default=0.0,
+                    help="stop after this many seconds (default 0: until interrupted)")
 
     d = sub.add_parser("demo", help="tear the built-in default tissue and report")
     d.add_argument("--out-dir", type=Path, default=Path("out"), help="where the torn mesh goes (default out/)")
@@ -131,6 +147,57 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_serve(args) -> int:
+    import signal
+    import threading
+
+    import zenoh
+
+    from lacero_protocol.zconf import config_entries
+
+    from .service.server import Server, ServerConfig
+    from .tear.warmup import warm_up
+
+    log = logging.getLogger("lacero.server")
+    for flag in ("max_sessions", "max_vertices", "max_message_bytes"):
+        if getattr(args, flag) < 1:
+            print(f"lacero-server serve: --{flag.replace('_', '-')} must be at least 1", file=sys.stderr)
+            return EXIT_BAD_INPUT
+    roots = args.mesh_root or [Path.cwd()]
+    for r in roots:
+        if not r.is_dir():
+            print(f"lacero-server serve: --mesh-root {r}: not a folder", file=sys.stderr)
+            return EXIT_BAD_INPUT
+    try:
+        conf = zenoh.Config.from_file(str(args.config)) if args.config else zenoh.Config()
+        for key, value in config_entries(args):
+            conf.insert_json5(key, value)
+    except Exception as exc:
+        print(f"lacero-server serve: bad zenoh configuration: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    t0 = time.perf_counter()
+    cold = warm_up()
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    try:
+        zsession = zenoh.open(conf)
+    except Exception as exc:
+        print(f"lacero-server serve: cannot open the zenoh session: {exc}", file=sys.stderr)
+        return 1
+    with zsession:
+        server = Server(zsession, ServerConfig(mesh_roots=roots, max_sessions=args.max_sessions,
+                                               max_vertices=args.max_vertices, idle_timeout=args.idle_timeout,
+                                               max_message_bytes=args.max_message_bytes))
+        listen = args.listen if args.listen is not None else args._listen_default
+        log.info("ready: serving lacero/v1 sessions (mode %s, listening on %s; kernels loaded in %.0f ms, "
+                 "up in %.2f s)", args.mode, ", ".join(listen) or "nothing", cold, time.perf_counter() - t0)
+        stop.wait(args.run_for if args.run_for > 0 else None)
+        server.close()
+    log.info("stopped")
+    return 0
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
@@ -139,6 +206,8 @@ def main(argv=None) -> int:
         return cmd_tear(args)
     if args.command == "demo":
         return cmd_demo(args)
+    if args.command == "serve":
+        return cmd_serve(args)
     return EXIT_BAD_INPUT
 
 

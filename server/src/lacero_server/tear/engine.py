@@ -35,6 +35,14 @@ class BladeSample:
 
 
 @dataclass
+class _Stroke:
+    prev: BladeSample
+    index: int
+    box_end: BoxEnd | None = None
+    length: float = 0.0
+
+
+@dataclass
 class StepResult:
     record: ChangeRecord
     defects: int
@@ -64,10 +72,9 @@ class TearEngine:
         self._cand = np.empty(1024, np.int32)
         self._out_cap = 0
         self._alloc_out(4096)
-        self._prev: BladeSample | None = None
-        self._box_end: BoxEnd | None = None
-        self.stroke = -1
-        self._stroke_len = 0.0
+        # one stroke per blade (key), so several tools can tear the same mesh at once
+        self._strokes: dict[object, _Stroke] = {}
+        self._stroke_count = 0
         self._pieces = PieceBuffers()
         # lips of width-0 tears, for the opening: chunks of (vertex slots, direction away from the other lip,
         # stroke, arc length along the stroke); later chunks win for a vertex torn again
@@ -87,30 +94,31 @@ class TearEngine:
 
     # -- public ----------------------------------------------------------------------------------------------
 
-    def end_stroke(self) -> None:
-        self._prev = None
-        self._box_end = None
+    def end_stroke(self, key=None) -> None:
+        """End the stroke of blade ``key``: its next active sample starts a new stroke."""
+        self._strokes.pop(key, None)
 
-    def step(self, sample: BladeSample) -> StepResult:
-        """Tear from the previous sample to this one (if both are active) and apply the change."""
+    def step(self, sample: BladeSample, key=None) -> StepResult:
+        """Tear from blade ``key``'s previous sample to this one (if both are active) and apply the change."""
         if not sample.active:
-            self.end_stroke()
+            self.end_stroke(key)
             return StepResult(ChangeRecord.empty(self.mesh.version), 0)
-        prev, self._prev = self._prev, sample
-        if prev is None:
-            self.stroke += 1
-            self._stroke_len = 0.0
+        stroke = self._strokes.get(key)
+        if stroke is None:
+            self._strokes[key] = _Stroke(sample, self._stroke_count)
+            self._stroke_count += 1
             return StepResult(ChangeRecord.empty(self.mesh.version), 0)
+        prev = stroke.prev
         margin = 2.0 * self.tol.snap_cap + 1e-9 * self.tol.extent
-        pieces = step_pieces(prev.tip, prev.end, sample.tip, sample.end, self.width, self._box_end,
+        pieces = step_pieces(prev.tip, prev.end, sample.tip, sample.end, self.width, stroke.box_end,
                              self.tol.motion, margin, self._pieces)
-        if pieces is None:
-            self._prev = prev  # a blade that did not move: keep tearing from where it was
+        if pieces is None:  # a blade that did not move: keep tearing from where it was
             return StepResult(ChangeRecord.empty(self.mesh.version), 0)
-        self._box_end = pieces.box_end
-        u0 = self._stroke_len
-        self._stroke_len += float(np.linalg.norm(pieces.motion))
-        return self._tear(pieces, prev, u0)
+        stroke.prev = sample
+        stroke.box_end = pieces.box_end
+        u0 = stroke.length
+        stroke.length += float(np.linalg.norm(pieces.motion))
+        return self._tear(pieces, prev, u0, stroke.index)
 
     # -- internals -------------------------------------------------------------------------------------------
 
@@ -122,7 +130,7 @@ class TearEngine:
                 return self._cand[:n]
             self._cand = np.empty(2 * len(self._cand), np.int32)
 
-    def _tear(self, pieces: StepPieces, prev: BladeSample, u0: float) -> StepResult:
+    def _tear(self, pieces: StepPieces, prev: BladeSample, u0: float, stroke: int) -> StepResult:
         m = self.mesh
         cand = self._query(pieces)
         if len(cand) == 0:
@@ -170,15 +178,16 @@ class TearEngine:
         m.apply(record)
         self.grid.insert(m.vertex_pos, m.face_vert, m.face_alive, fids)
         if nlip:
-            self._record_lips(nlip, vids, prev, pieces, u0)
+            self._record_lips(nlip, vids, prev, pieces, u0, stroke)
         return StepResult(record, defects)
 
-    def _record_lips(self, nlip: int, vids: np.ndarray, prev: BladeSample, pieces: StepPieces, u0: float):
+    def _record_lips(self, nlip: int, vids: np.ndarray, prev: BladeSample, pieces: StepPieces, u0: float,
+                     stroke: int):
         lv = self._out_lip_v[:nlip]
         slots = np.where(lv >= 0, lv, vids[np.maximum(-lv - 1, 0)] if len(vids) else lv)
         mid = 0.5 * (prev.tip + prev.end)
         motion = pieces.motion.copy()
-        self._lips.append((slots, self._out_lip_dir[:nlip].copy(), self.stroke, (mid, motion, u0)))
+        self._lips.append((slots, self._out_lip_dir[:nlip].copy(), stroke, (mid, motion, u0)))
 
     def lips(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Every lip vertex of the width-0 tears so far: (slots, direction away from the other lip (n, 3),

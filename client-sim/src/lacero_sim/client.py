@@ -1,0 +1,109 @@
+"""A thin Lacero client over Zenoh: join, snapshot, poses out, deltas in. What a headset does, in Python.
+
+Callbacks only enqueue (a slow callback would stall the Zenoh session); the caller drains the queue.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import time
+
+import zenoh
+
+from lacero_protocol import keys
+from lacero_protocol.messages import (Ack, Control, Delta, Error, Join, Joined, Message, Pose, ProtocolError,
+                                      Snapshot, SnapshotRequest, decode)
+
+log = logging.getLogger("lacero.sim")
+
+
+class ServerError(RuntimeError):
+    def __init__(self, error: Error):
+        super().__init__(f"{error.code}: {error.message}")
+        self.error = error
+
+
+class LaceroClient:
+    def __init__(self, zsession: zenoh.Session, session_id: str, client_id: str):
+        self.z = zsession
+        self.session_id = keys.check_id(session_id, "session id")
+        self.client_id = keys.check_id(client_id, "client id")
+        self.bytes_up = 0
+        self.bytes_down = 0
+        self.deltas: queue.Queue = queue.Queue()
+        self.others: queue.Queue = queue.Queue(maxsize=10_000)
+        self._pose_pub = self.z.declare_publisher(keys.pose(session_id, client_id),
+                                                  congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+        self._delta_sub = self.z.declare_subscriber(keys.delta(session_id), self._on_delta)
+        self._pose_sub = self.z.declare_subscriber(keys.poses(session_id), self._on_pose)
+
+    def _on_delta(self, sample: zenoh.Sample) -> None:
+        data = sample.payload.to_bytes()
+        self.deltas.put((time.perf_counter(), data))
+
+    def _on_pose(self, sample: zenoh.Sample) -> None:
+        if str(sample.key_expr).endswith("/" + self.client_id):
+            return
+        try:
+            self.others.put_nowait(sample.payload.to_bytes())
+        except queue.Full:
+            pass
+
+    def request(self, key: str, msg: Message, timeout: float = 5.0) -> Message | None:
+        """One query; the decoded reply, or None when nobody answered in time."""
+        payload = msg.encode()
+        self.bytes_up += len(payload)
+        for reply in self.z.get(key, payload=payload, timeout=timeout):
+            if reply.ok is None:
+                continue
+            data = reply.ok.payload.to_bytes()
+            self.bytes_down += len(data)
+            reply_msg = decode(data, max_bytes=1 << 30)
+            if isinstance(reply_msg, Error):
+                raise ServerError(reply_msg)
+            return reply_msg
+        return None
+
+    def join(self, mesh: str | None, width: float, blade_length: float, wait: float = 30.0) -> Joined:
+        """Create or join the session, retrying for up to ``wait`` seconds while no server answers."""
+        deadline = time.monotonic() + wait
+        msg = Join(self.client_id, mesh, width, blade_length)
+        while True:
+            reply = self.request(keys.join(self.session_id), msg, timeout=min(2.0, max(0.1, wait)))
+            if isinstance(reply, Joined):
+                return reply
+            if reply is not None:
+                raise ProtocolError(f"join answered with {reply.KIND!r}")
+            if time.monotonic() >= deadline:
+                raise TimeoutError(f"no Lacero server answered a join for session {self.session_id!r} "
+                                   f"within {wait:g} s")
+            time.sleep(0.2)
+
+    def snapshot(self) -> Snapshot:
+        reply = self.request(keys.snapshot(self.session_id), SnapshotRequest(self.client_id), timeout=10.0)
+        if not isinstance(reply, Snapshot):
+            raise TimeoutError("no snapshot reply")
+        return reply
+
+    def control(self, op: str, transform=None) -> Ack:
+        reply = self.request(keys.control(self.session_id), Control(self.client_id, op, transform))
+        if not isinstance(reply, Ack):
+            raise TimeoutError(f"no reply to control {op!r}")
+        return reply
+
+    def send_pose(self, pose: Pose) -> None:
+        data = pose.encode()
+        self.bytes_up += len(data)
+        self._pose_pub.put(data)
+
+    def decode_delta(self, data: bytes) -> Delta:
+        self.bytes_down += len(data)
+        return decode(data, max_bytes=1 << 30, expect=Delta)
+
+    def close(self) -> None:
+        for decl in (self._pose_pub, self._delta_sub, self._pose_sub):
+            try:
+                decl.undeclare()
+            except Exception:
+                pass

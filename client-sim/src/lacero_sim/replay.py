@@ -1,0 +1,152 @@
+"""Replay a recorded gesture against a server, mirror every delta, and measure.
+
+The replay joins (or creates) the session, fetches the snapshot, sends each sample as a pose at its recorded
+time (scaled by ``speed``), applies every delta to a local :class:`Mirror` and checks its digest. On a
+sequence gap it fetches a fresh snapshot and carries on. Latency is from a pose being sent to its delta
+being applied, on this client's clock.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+from lacero_protocol.gesture import Gesture
+from lacero_protocol.messages import Delta, Pose, ProtocolError
+from lacero_protocol.mirror import Mirror
+
+from .client import LaceroClient
+
+
+def nearest_rank(values, pct: float) -> float:
+    if not values:
+        return 0.0
+    s = sorted(values)
+    return float(s[max(1, math.ceil(pct / 100.0 * len(s))) - 1])
+
+
+@dataclass
+class ReplayStats:
+    deltas: int = 0
+    mismatches: int = 0
+    gaps: int = 0
+    resyncs: int = 0
+    duplicates: int = 0
+    latency_ms: list = field(default_factory=list)
+    answered: set = field(default_factory=set)
+
+
+class Replayer:
+    def __init__(self, client: LaceroClient, mirror: Mirror):
+        self.client = client
+        self.mirror = mirror
+        self.stats = ReplayStats()
+        self.sent: dict[int, float] = {}
+
+    def drain(self, block_until: float | None = None) -> None:
+        """Apply every queued delta (waiting until ``block_until`` for more, if given)."""
+        q = self.client.deltas
+        while True:
+            timeout = None if block_until is None else block_until - time.perf_counter()
+            try:
+                if timeout is None:
+                    arrived, data = q.get_nowait()
+                elif timeout <= 0:
+                    return
+                else:
+                    arrived, data = q.get(timeout=timeout)
+            except Exception:
+                return
+            self._apply(data)
+            if block_until is not None and self.all_answered():
+                return
+
+    def _apply(self, data: bytes) -> None:
+        try:
+            delta = self.client.decode_delta(data)
+        except ProtocolError:
+            self.stats.mismatches += 1
+            return
+        m = self.mirror
+        if delta.seq <= m.seq:
+            self.stats.duplicates += 1
+            return
+        if delta.prev != m.seq:
+            self.stats.gaps += 1
+            self._resync()
+            if delta.seq <= self.mirror.seq or delta.prev != self.mirror.seq:
+                return
+        ok = self.mirror.apply(delta)
+        now = time.perf_counter()
+        self.stats.deltas += 1
+        if not ok:
+            self.stats.mismatches += 1
+        self._answered(delta, now)
+
+    def _answered(self, delta: Delta, now: float) -> None:
+        if delta.client == self.client.client_id and delta.pose_seq in self.sent:
+            if delta.pose_seq not in self.stats.answered:
+                self.stats.answered.add(delta.pose_seq)
+                self.stats.latency_ms.append((now - self.sent[delta.pose_seq]) * 1e3)
+
+    def _resync(self) -> None:
+        self.stats.resyncs += 1
+        snap = self.client.snapshot()
+        self.mirror = Mirror(snap)
+
+    def all_answered(self) -> bool:
+        return len(self.stats.answered) >= len(self.sent)
+
+
+def replay(client: LaceroClient, gesture: Gesture, mirror: Mirror, speed: float = 1.0,
+           answer_timeout: float = 10.0) -> tuple[Replayer, dict]:
+    """Send the gesture's samples at their recorded times; return the replayer and the report."""
+    r = Replayer(client, mirror)
+    t0 = time.perf_counter()
+    start_t = gesture.samples[0].t if gesture.samples else 0.0
+    for seq, s in enumerate(gesture.samples, start=1):
+        due = t0 + (s.t - start_t) / speed
+        r.drain(block_until=None)
+        while (wait := due - time.perf_counter()) > 0:
+            r.drain(block_until=time.perf_counter() + min(wait, 0.002))
+        pose = Pose(client.client_id, seq, time.time(), s.tool, s.p, s.q, s.active)
+        if s.active:
+            r.sent[seq] = time.perf_counter()
+        client.send_pose(pose)
+    deadline = time.perf_counter() + answer_timeout
+    while not r.all_answered() and time.perf_counter() < deadline:
+        r.drain(block_until=min(deadline, time.perf_counter() + 0.05))
+    r.drain()
+    st = r.stats
+    unanswered = len(r.sent) - len(st.answered)
+    lat = st.latency_ms
+    report = {
+        "session": client.session_id,
+        "client": client.client_id,
+        "poses": len(gesture.samples),
+        "active_poses": len(r.sent),
+        "deltas": st.deltas,
+        "latency_ms": {"p50": round(nearest_rank(lat, 50), 3), "p99": round(nearest_rank(lat, 99), 3),
+                       "max": round(max(lat), 3) if lat else 0.0},
+        "bytes_up": client.bytes_up,
+        "bytes_down": client.bytes_down,
+        "mismatches": st.mismatches,
+        "missing": st.gaps + unanswered,
+        "gaps": st.gaps,
+        "unanswered": unanswered,
+        "resyncs": st.resyncs,
+        "duplicates": st.duplicates,
+        "seq": r.mirror.seq,
+        "version": r.mirror.version,
+        "vertices": r.mirror.vertex_count,
+        "faces": int(r.mirror.face_alive.sum()),
+        "digest": f"{r.mirror.digest:016x}",
+        "digest_full_check": r.mirror.full_digest() == r.mirror.digest,
+    }
+    return r, report
+
+
+def failed(report: dict) -> bool:
+    """Whether the run must exit non-zero: a digest mismatch, an unrecovered gap or an unanswered pose."""
+    return report["mismatches"] > 0 or report["unanswered"] > 0 or not report["digest_full_check"]

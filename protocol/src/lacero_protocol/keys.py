@@ -1,0 +1,58 @@
+"""Key expressions of protocol v1. ``<session>`` and ``<client>`` are chunks of [A-Za-z0-9_-], 1-64 long."""
+
+from __future__ import annotations
+
+import re
+
+PREFIX = "lacero/v1"
+_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+
+def check_id(value: str, what: str) -> str:
+    if not isinstance(value, str) or not _ID.match(value):
+        raise ValueError(f"{what} must be 1-64 characters of A-Z a-z 0-9 _ -, got {value!r}")
+    return value
+
+
+def session_root(session: str) -> str:
+    return f"{PREFIX}/session/{check_id(session, 'session id')}"
+
+
+def join(session: str) -> str:
+    return f"{session_root(session)}/join"
+
+
+def snapshot(session: str) -> str:
+    return f"{session_root(session)}/snapshot"
+
+
+def control(session: str) -> str:
+    return f"{session_root(session)}/control"
+
+
+def delta(session: str) -> str:
+    return f"{session_root(session)}/delta"
+
+
+def pose(session: str, client: str) -> str:
+    return f"{session_root(session)}/pose/{check_id(client, 'client id')}"
+
+
+def poses(session: str) -> str:
+    """Every client's poses in a session (the server and other clients subscribe to this)."""
+    return f"{session_root(session)}/pose/*"
+
+
+# What the server declares: one queryable and one subscriber for all sessions.
+ALL_QUERIES = f"{PREFIX}/session/*/*"
+ALL_POSES = f"{PREFIX}/session/*/pose/*"
+
+
+def parse(key: str) -> tuple[str, str, str | None]:
+    """(session, channel, client or None) of a key under lacero/v1/session; ValueError otherwise."""
+    parts = key.split("/")
+    if len(parts) < 4 or parts[0] != "lacero" or parts[1] != "v1" or parts[2] != "session":
+        raise ValueError(f"not a Lacero v1 session key: {key!r}")
+    session, channel = parts[3], parts[4] if len(parts) > 4 else ""
+    client = parts[5] if channel == "pose" and len(parts) == 6 else None
+    return session, channel, client

@@ -1,0 +1,318 @@
+"""Protocol v1 messages: frozen dataclasses with explicit msgpack encode/decode (see PROTOCOL.md).
+
+Every message is a msgpack map with string keys. Two keys are common: ``"v"`` (protocol version, 1) and
+``"kind"`` (the message type). Arrays travel as msgpack ``bin`` holding little-endian bytes of a fixed dtype
+and a shape implied by the field (``f4x3``: float32 rows of 3; ``u4``: uint32; ``u4x3``: uint32 rows of 3).
+:func:`decode` checks version, kind, every field's type, dtype and shape, and raises one
+:class:`ProtocolError` for anything malformed. Fields are only ever appended; unknown keys are ignored.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import MISSING, dataclass, fields
+from typing import ClassVar
+
+import msgpack
+import numpy as np
+
+VERSION = 1
+DEFAULT_MAX_BYTES = 1 << 20
+
+
+class ProtocolError(ValueError):
+    """A message is malformed. ``code`` is the error code an error reply carries."""
+
+    def __init__(self, message: str, code: str = "bad_message"):
+        super().__init__(message)
+        self.code = code
+
+
+# -- field types ----------------------------------------------------------------------------------------------
+
+_ARRAY = {"f4x3": ("<f4", 3), "u4": ("<u4", 0), "u4x3": ("<u4", 3)}
+
+
+def _check(kind: str, name: str, ftype: str, value):
+    where = f"{kind}.{name}"
+    if ftype in _ARRAY:
+        dtype, cols = _ARRAY[ftype]
+        if not isinstance(value, (bytes, bytearray)):
+            raise ProtocolError(f"{where} must be binary ({dtype}{' x' + str(cols) if cols else ''})")
+        item = np.dtype(dtype).itemsize * max(cols, 1)
+        if len(value) % item:
+            raise ProtocolError(f"{where} has {len(value)} bytes, not a whole number of {item}-byte rows")
+        arr = np.frombuffer(value, dtype=dtype)
+        arr = arr.reshape(-1, cols) if cols else arr
+        if dtype == "<f4" and not np.isfinite(arr).all():
+            raise ProtocolError(f"{where} holds NaN or infinity")
+        return arr
+    if ftype == "str":
+        if not isinstance(value, str):
+            raise ProtocolError(f"{where} must be a string")
+        return value
+    if ftype == "str?":
+        if value is not None and not isinstance(value, str):
+            raise ProtocolError(f"{where} must be a string or nil")
+        return value
+    if ftype in ("int", "uint64"):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0 or value >= 1 << 64:
+            raise ProtocolError(f"{where} must be a non-negative integer")
+        return value
+    if ftype == "int?":
+        if value is None:
+            return None
+        return _check(kind, name, "int", value)
+    if ftype == "float":
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ProtocolError(f"{where} must be a finite number")
+        return float(value)
+    if ftype == "bool":
+        if not isinstance(value, bool):
+            raise ProtocolError(f"{where} must be true or false")
+        return value
+    if ftype.startswith("vec"):
+        n = int(ftype[3:])
+        if not isinstance(value, (list, tuple)) or len(value) != n:
+            raise ProtocolError(f"{where} must be an array of {n} numbers")
+        out = []
+        for x in value:
+            if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+                raise ProtocolError(f"{where} must hold {n} finite numbers")
+            out.append(float(x))
+        return tuple(out)
+    if ftype == "vec16?":
+        return None if value is None else _check(kind, name, "vec16", value)
+    raise AssertionError(ftype)
+
+
+def _to_wire(ftype: str, value):
+    if ftype in _ARRAY:
+        dtype, cols = _ARRAY[ftype]
+        arr = np.ascontiguousarray(value, dtype=dtype)
+        return arr.tobytes()
+    if ftype.startswith("vec") and value is not None:
+        return [float(x) for x in value]
+    if ftype == "float":
+        return float(value)
+    return value
+
+
+@dataclass(frozen=True)
+class Message:
+    KIND: ClassVar[str] = ""
+    FIELDS: ClassVar[tuple[tuple[str, str], ...]] = ()
+
+    def encode(self) -> bytes:
+        body = {"v": VERSION, "kind": self.KIND}
+        for name, ftype in self.FIELDS:
+            body[name] = _to_wire(ftype, getattr(self, name))
+        return msgpack.packb(body, use_bin_type=True)
+
+
+_KINDS: dict[str, type[Message]] = {}
+
+
+def _register(cls):
+    _KINDS[cls.KIND] = cls
+    return cls
+
+
+@_register
+@dataclass(frozen=True)
+class Join(Message):
+    """Create or join a session (query payload). ``mesh`` None means the built-in default tissue."""
+
+    KIND: ClassVar[str] = "join"
+    FIELDS: ClassVar = (("client", "str"), ("mesh", "str?"), ("width", "float"), ("blade_length", "float"))
+    client: str
+    mesh: str | None = None
+    width: float = 0.0
+    blade_length: float = 0.02
+
+
+@_register
+@dataclass(frozen=True)
+class Joined(Message):
+    """Reply to a join: the session as it is now."""
+
+    KIND: ClassVar[str] = "joined"
+    FIELDS: ClassVar = (("session", "str"), ("client", "str"), ("seq", "int"), ("version", "int"),
+                        ("width", "float"), ("vertex_count", "int"), ("face_count", "int"),
+                        ("transform", "vec16"))
+    session: str
+    client: str
+    seq: int
+    version: int
+    width: float
+    vertex_count: int
+    face_count: int
+    transform: tuple
+
+
+@_register
+@dataclass(frozen=True)
+class SnapshotRequest(Message):
+    KIND: ClassVar[str] = "snapshot_request"
+    FIELDS: ClassVar = (("client", "str"),)
+    client: str
+
+
+@_register
+@dataclass(frozen=True)
+class Snapshot(Message):
+    """All a client needs to draw, current at delta ``seq``."""
+
+    KIND: ClassVar[str] = "snapshot"
+    FIELDS: ClassVar = (("session", "str"), ("seq", "int"), ("version", "int"), ("positions", "f4x3"),
+                        ("face_ids", "u4"), ("face_vert", "u4x3"), ("digest", "uint64"), ("transform", "vec16"))
+    session: str
+    seq: int
+    version: int
+    positions: np.ndarray
+    face_ids: np.ndarray
+    face_vert: np.ndarray
+    digest: int
+    transform: tuple
+
+
+@_register
+@dataclass(frozen=True)
+class Pose(Message):
+    """One tool pose sample, in the session's world frame (metres; q = x, y, z, w)."""
+
+    KIND: ClassVar[str] = "pose"
+    FIELDS: ClassVar = (("client", "str"), ("seq", "int"), ("t", "float"), ("tool", "str"), ("p", "vec3"),
+                        ("q", "vec4"), ("active", "bool"))
+    client: str
+    seq: int
+    t: float
+    tool: str
+    p: tuple
+    q: tuple
+    active: bool
+
+
+@_register
+@dataclass(frozen=True)
+class Delta(Message):
+    """What one pose changed. ``seq`` follows ``prev`` by one; the record fields are a change record (see
+    PROTOCOL.md) with positions as float32; ``digest`` is the state's digest after applying it."""
+
+    KIND: ClassVar[str] = "delta"
+    FIELDS: ClassVar = (("session", "str"), ("seq", "int"), ("prev", "int"), ("version", "int"),
+                        ("vertex_ids", "u4"), ("vertex_pos", "f4x3"), ("face_removed", "u4"),
+                        ("face_ids", "u4"), ("face_vert", "u4x3"), ("moved_ids", "u4"), ("moved_pos", "f4x3"),
+                        ("digest", "uint64"), ("client", "str"), ("pose_seq", "int"), ("pose_t", "float"))
+    session: str
+    seq: int
+    prev: int
+    version: int
+    vertex_ids: np.ndarray
+    vertex_pos: np.ndarray
+    face_removed: np.ndarray
+    face_ids: np.ndarray
+    face_vert: np.ndarray
+    moved_ids: np.ndarray
+    moved_pos: np.ndarray
+    digest: int
+    client: str
+    pose_seq: int
+    pose_t: float
+
+
+@_register
+@dataclass(frozen=True)
+class Control(Message):
+    """A session operation (query payload): ``leave``, ``reset``, ``close`` or ``set_transform``."""
+
+    KIND: ClassVar[str] = "control"
+    OPS: ClassVar = ("leave", "reset", "close", "set_transform")
+    FIELDS: ClassVar = (("client", "str"), ("op", "str"), ("transform", "vec16?"))
+    client: str
+    op: str
+    transform: tuple | None = None
+
+
+@_register
+@dataclass(frozen=True)
+class Ack(Message):
+    KIND: ClassVar[str] = "ack"
+    FIELDS: ClassVar = (("session", "str"), ("op", "str"), ("seq", "int"), ("version", "int"))
+    session: str
+    op: str
+    seq: int
+    version: int
+
+
+@_register
+@dataclass(frozen=True)
+class Error(Message):
+    """An error reply (or a log line, for publications). ``ref`` names what it refers to."""
+
+    KIND: ClassVar[str] = "error"
+    FIELDS: ClassVar = (("code", "str"), ("message", "str"), ("ref", "str"))
+    code: str
+    message: str
+    ref: str = ""
+
+
+def decode(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES, expect: type[Message] | None = None) -> Message:
+    """Decode and validate one message. Raises ProtocolError naming what is wrong."""
+    if len(data) > max_bytes:
+        raise ProtocolError(f"message of {len(data)} bytes is over the {max_bytes}-byte cap", "too_large")
+    try:
+        body = msgpack.unpackb(data, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several types for garbage
+        raise ProtocolError(f"not valid msgpack ({type(exc).__name__})") from None
+    if not isinstance(body, dict):
+        raise ProtocolError("a message must be a msgpack map")
+    if body.get("v") != VERSION or isinstance(body.get("v"), bool):
+        raise ProtocolError(f"unsupported protocol version {body.get('v')!r} (this side speaks {VERSION})",
+                            "bad_version")
+    kind = body.get("kind")
+    cls = _KINDS.get(kind) if isinstance(kind, str) else None
+    if cls is None:
+        raise ProtocolError(f"unknown message kind {kind!r}", "unknown_kind")
+    if expect is not None and cls is not expect:
+        raise ProtocolError(f"expected a {expect.KIND!r} message, got {kind!r}", "unexpected_kind")
+    values = {}
+    defaults = {f.name for f in fields(cls) if f.default is not MISSING or f.default_factory is not MISSING}
+    for name, ftype in cls.FIELDS:
+        if name not in body:
+            if name in defaults:
+                continue
+            raise ProtocolError(f"{kind}.{name} is missing")
+        values[name] = _check(kind, name, ftype, body[name])
+    msg = cls(**values)
+    _validate(msg)
+    return msg
+
+
+def _validate(msg: Message) -> None:
+    if isinstance(msg, Pose):
+        if max(abs(c) for c in msg.q) == 0.0:
+            raise ProtocolError("pose.q is a zero quaternion", "bad_pose")
+    if isinstance(msg, Join):
+        if msg.width < 0:
+            raise ProtocolError("join.width must be >= 0")
+        if not msg.blade_length > 0:
+            raise ProtocolError("join.blade_length must be > 0")
+    if isinstance(msg, Control) and msg.op not in Control.OPS:
+        raise ProtocolError(f"control.op must be one of {', '.join(Control.OPS)}, got {msg.op!r}")
+    if isinstance(msg, Control) and msg.op == "set_transform" and msg.transform is None:
+        raise ProtocolError("control.transform is required for set_transform")
+    if isinstance(msg, (Snapshot, Delta)):
+        n = len(msg.face_ids)
+        if len(msg.face_vert) != n:
+            raise ProtocolError(f"{msg.KIND}.face_vert has {len(msg.face_vert)} rows for {n} face ids")
+    if isinstance(msg, Delta):
+        if len(msg.vertex_ids) != len(msg.vertex_pos):
+            raise ProtocolError("delta.vertex_pos rows do not match delta.vertex_ids")
+        if len(msg.moved_ids) != len(msg.moved_pos):
+            raise ProtocolError("delta.moved_pos rows do not match delta.moved_ids")
+        if msg.seq != msg.prev + 1:
+            raise ProtocolError("delta.seq must be delta.prev + 1")
+
+
+IDENTITY = (1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0)

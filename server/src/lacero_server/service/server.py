@@ -1,0 +1,246 @@
+"""``lacero-server serve``: many tissue sessions behind one Zenoh session.
+
+Key expressions and messages are in protocol/PROTOCOL.md. The server declares one queryable for every
+session's ``join``, ``snapshot`` and ``control`` queries and one subscriber for every session's poses.
+Their callbacks only decode and enqueue: session creation (which may read a mesh file) runs on an admin
+worker, everything else on the session's own worker, so a slow or busy session never stalls the others.
+Bad input gets an error reply (queries) or a log line (publications); it changes no state.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from lacero_protocol import keys
+from lacero_protocol.messages import (Ack, Control, Error, Join, Joined, Pose, ProtocolError, SnapshotRequest,
+                                      decode)
+
+from ..mesh.default_tissue import slab
+from ..mesh.tissue import TissueMesh
+from .session import Session, SessionLimits
+
+log = logging.getLogger("lacero.server")
+
+
+@dataclass
+class ServerConfig:
+    mesh_roots: list[Path] = field(default_factory=lambda: [Path.cwd()])
+    max_sessions: int = 64
+    max_vertices: int = 500_000
+    idle_timeout: float = 600.0
+    max_message_bytes: int = 1 << 20
+
+
+def default_tissue() -> TissueMesh:
+    pos, faces = slab()
+    return TissueMesh(pos, faces)
+
+
+class Server:
+    def __init__(self, zsession: zenoh.Session, config: ServerConfig):
+        self.z = zsession
+        self.config = config
+        self.roots = [Path(os.path.realpath(r)) for r in config.mesh_roots]
+        self.sessions: dict[str, Session] = {}
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._lock = threading.Lock()
+        self._admin: queue.Queue = queue.Queue()
+        self._stop = threading.Event()
+        self._threads = [threading.Thread(target=self._admin_loop, name="admin", daemon=True),
+                         threading.Thread(target=self._expiry_loop, name="expiry", daemon=True)]
+        for t in self._threads:
+            t.start()
+        self._queryable = self.z.declare_queryable(keys.ALL_QUERIES, self._on_query)
+        self._subscriber = self.z.declare_subscriber(keys.ALL_POSES, self._on_pose)
+
+    # -- zenoh callbacks: decode and enqueue only ---------------------------------------------------------------
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        key = str(query.key_expr)
+        try:
+            sid, channel, _ = keys.parse(key)
+            keys.check_id(sid, "session id")
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            msg = decode(payload, self.config.max_message_bytes)
+        except (ValueError, ProtocolError) as exc:
+            code = getattr(exc, "code", "bad_request")
+            self._reply(query, Error(code, str(exc), key))
+            return
+        if channel == "join" and isinstance(msg, Join):
+            self._admin.put((self._join, query, sid, msg))
+            return
+        session = self.sessions.get(sid)
+        if session is None:
+            self._reply(query, Error("unknown_session", f"no session {sid!r} on this server", key))
+            return
+        if channel == "snapshot" and isinstance(msg, SnapshotRequest):
+            session.submit(lambda: self._reply(query, session.snapshot()))
+        elif channel == "control" and isinstance(msg, Control):
+            if msg.op == "close":
+                self._admin.put((self._close, query, sid, msg))
+            else:
+                session.submit(lambda: self._control(query, session, msg))
+        else:
+            self._reply(query, Error("unexpected_kind", f"a {msg.KIND!r} message does not belong on {channel!r}",
+                                     key))
+
+    def _on_pose(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            sid, _, client = keys.parse(key)
+            msg = decode(sample.payload.to_bytes(), self.config.max_message_bytes, expect=Pose)
+            if msg.client != client:
+                raise ProtocolError(f"pose from client {msg.client!r} published on {client!r}'s key", "bad_pose")
+        except (ValueError, ProtocolError) as exc:
+            log.warning("dropped publication on %s: %s", key, exc)
+            return
+        session = self.sessions.get(sid)
+        if session is None:
+            log.warning("dropped pose on %s: no session %r", key, sid)
+            return
+
+        def work():
+            err = session.handle_pose(msg)
+            if err is not None:
+                log.warning("session %s: %s", sid, err.message)
+        session.submit(work)
+
+    # -- replies ---------------------------------------------------------------------------------------------------
+
+    def _reply(self, query: zenoh.Query, msg) -> None:
+        try:
+            query.reply(query.key_expr, msg.encode())
+        except Exception as exc:  # the querier may have gone; nothing to undo
+            log.debug("reply failed: %s", exc)
+        finally:
+            query.drop()
+
+    # -- admin work ----------------------------------------------------------------------------------------------
+
+    def _admin_loop(self) -> None:
+        while True:
+            item = self._admin.get()
+            if item is None:
+                return
+            fn, *args = item
+            try:
+                fn(*args)
+            except Exception:
+                log.exception("admin work failed")
+                self._reply(args[0], Error("internal", "the server failed to handle this request", ""))
+
+    def resolve_mesh(self, name: str) -> Path:
+        """A mesh path the server may read: inside a mesh root after resolving symbolic links."""
+        path = Path(os.path.realpath(name))
+        if not any(path == r or r in path.parents for r in self.roots):
+            raise ValueError(f"mesh {name!r} is outside the folders this server may read")
+        if not path.is_file():
+            raise ValueError(f"mesh {name!r} does not exist")
+        return path
+
+    def _join(self, query, sid: str, msg: Join) -> None:
+        key = str(query.key_expr)
+        with self._lock:
+            session = self.sessions.get(sid)
+        if session is None:
+            if len(self.sessions) >= self.config.max_sessions:
+                self._reply(query, Error("session_cap", f"this server holds its cap of {self.config.max_sessions} "
+                                         "sessions", key))
+                return
+            try:
+                make = self._mesh_factory(msg.mesh)
+                mesh = make()
+            except ValueError as exc:
+                self._reply(query, Error("bad_mesh", str(exc), key))
+                return
+            if mesh.vertex_count > self.config.max_vertices:
+                self._reply(query, Error("vertex_cap", f"mesh has {mesh.vertex_count} vertices, over the cap of "
+                                         f"{self.config.max_vertices}", key))
+                return
+            pub = self.z.declare_publisher(keys.delta(sid), congestion_control=zenoh.CongestionControl.BLOCK,
+                                           express=True)
+            session = Session(sid, lambda first=[mesh]: first.pop() if first else make(), msg.width,
+                              msg.blade_length, pub.put, SessionLimits(self.config.max_vertices))
+            with self._lock:
+                self.sessions[sid] = session
+                self._publishers[sid] = pub
+            log.info("session %s created for %s (%s, %d vertices, width %g)", sid, msg.client,
+                     msg.mesh or "default tissue", mesh.vertex_count, msg.width)
+
+        def joined():
+            session.clients.add(msg.client)
+            session.blades[msg.client] = msg.blade_length
+            m = session.published
+            self._reply(query, Joined(sid, msg.client, m.seq, m.version, session.width, m.vertex_count,
+                                      int(m.face_alive.sum()), tuple(session.transform.ravel())))
+        session.submit(joined)
+
+    def _mesh_factory(self, name):
+        if name is None:
+            return default_tissue
+        from ..mesh.io import MeshError, load_mesh
+        path = self.resolve_mesh(name)
+        try:
+            loaded = load_mesh(path)
+        except MeshError as exc:
+            raise ValueError(str(exc)) from None
+        pos, fv = loaded.mesh.vertex_pos[: loaded.mesh.vertex_count].copy(), loaded.mesh.face_vert[
+            loaded.mesh.alive_faces()].copy()
+        return lambda: TissueMesh(pos, fv)
+
+    def _control(self, query, session: Session, msg: Control) -> None:
+        if msg.op == "leave":
+            session.clients.discard(msg.client)
+            session.engine.end_stroke(msg.client)
+        elif msg.op == "reset":
+            session.reset(msg.client)
+        elif msg.op == "set_transform":
+            try:
+                session.set_transform(msg.transform)
+            except ValueError as exc:
+                self._reply(query, Error("bad_transform", str(exc), str(query.key_expr)))
+                return
+        m = session.published
+        self._reply(query, Ack(session.id, msg.op, m.seq, m.version))
+
+    def _close(self, query, sid: str, msg: Control) -> None:
+        session = self._remove(sid)
+        if session is not None:
+            self._reply(query, Ack(sid, "close", session.seq, session.published.version))
+        else:
+            self._reply(query, Error("unknown_session", f"no session {sid!r}", str(query.key_expr)))
+
+    def _remove(self, sid: str):
+        with self._lock:
+            session = self.sessions.pop(sid, None)
+            pub = self._publishers.pop(sid, None)
+        if session is not None:
+            session.stop()
+            log.info("session %s closed", sid)
+        if pub is not None:
+            pub.undeclare()
+        return session
+
+    def _expiry_loop(self) -> None:
+        while not self._stop.wait(min(1.0, self.config.idle_timeout / 4)):
+            now = time.monotonic()
+            for sid, s in list(self.sessions.items()):
+                if now - s.last_activity > self.config.idle_timeout:
+                    log.info("session %s expired after %.0f s idle", sid, self.config.idle_timeout)
+                    self._remove(sid)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._admin.put(None)
+        self._queryable.undeclare()
+        self._subscriber.undeclare()
+        for sid in list(self.sessions):
+            self._remove(sid)

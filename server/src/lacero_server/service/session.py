@@ -1,0 +1,209 @@
+"""One tissue session: its mesh and tear engine, the state it has published, and its own worker thread.
+
+Zenoh callbacks only put work on the session's queue; the worker tears, builds the delta from the change
+record, applies it to the session's *published state* (a :class:`~lacero_protocol.mirror.Mirror`, the same
+code a headset runs) to get the digest, and publishes it at once. Snapshots are served by the same worker,
+so a snapshot is always current at the delta sequence number it names.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from lacero_protocol.messages import IDENTITY, Delta, Error, Pose, ProtocolError, Snapshot
+from lacero_protocol.mirror import Mirror
+
+from ..mesh.tissue import TissueMesh
+from ..tear.blade import blade_segment
+from ..tear.engine import BladeSample, TearEngine
+from lacero_protocol import digest as dg
+
+log = logging.getLogger(__name__)
+
+_EMPTY_U4 = np.zeros(0, np.uint32)
+_EMPTY_U4x3 = np.zeros((0, 3), np.uint32)
+_EMPTY_F4x3 = np.zeros((0, 3), np.float32)
+
+
+def _quat_from_matrix(r: np.ndarray) -> np.ndarray:
+    """Unit quaternion (x, y, z, w) of a rotation matrix."""
+    w = math.sqrt(max(0.0, 1.0 + r[0, 0] + r[1, 1] + r[2, 2])) / 2
+    x = math.copysign(math.sqrt(max(0.0, 1.0 + r[0, 0] - r[1, 1] - r[2, 2])) / 2, r[2, 1] - r[1, 2])
+    y = math.copysign(math.sqrt(max(0.0, 1.0 - r[0, 0] + r[1, 1] - r[2, 2])) / 2, r[0, 2] - r[2, 0])
+    z = math.copysign(math.sqrt(max(0.0, 1.0 - r[0, 0] - r[1, 1] + r[2, 2])) / 2, r[1, 0] - r[0, 1])
+    q = np.array([x, y, z, w])
+    return q / np.linalg.norm(q)
+
+
+def _quat_mul(a, b):
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return np.array([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz])
+
+
+def check_transform(values) -> np.ndarray:
+    """A 4x4 row-major rigid transform (mesh to world) from 16 numbers; ValueError if it is not rigid."""
+    m = np.asarray(values, np.float64).reshape(4, 4)
+    r = m[:3, :3]
+    if not np.allclose(m[3], [0, 0, 0, 1]) or not np.allclose(r @ r.T, np.eye(3), atol=1e-6) \
+            or np.linalg.det(r) <= 0:
+        raise ValueError("transform must be a rigid (rotation + translation) 4x4 matrix, row-major, "
+                         "last row 0 0 0 1")
+    return m
+
+
+@dataclass
+class SessionLimits:
+    max_vertices: int = 500_000
+    max_pose_distance: float = 10.0  # in tissue sizes
+
+
+class Session:
+    def __init__(self, session_id: str, make_mesh: Callable[[], TissueMesh], width: float, blade_length: float,
+                 publish: Callable[[bytes], None], limits: SessionLimits):
+        self.id = session_id
+        self._make_mesh = make_mesh
+        self.width = width
+        self.blade_length = blade_length
+        self._publish = publish
+        self.limits = limits
+        self.transform = np.array(IDENTITY).reshape(4, 4)
+        self._inverse = np.eye(4)
+        self._qinv = np.array([0.0, 0.0, 0.0, 1.0])
+        self.clients: set[str] = set()
+        self.blades: dict[str, float] = {}
+        self.last_activity = time.monotonic()
+        self.seq = 0
+        self._build()
+        self._queue: queue.Queue = queue.Queue()
+        self._thread = threading.Thread(target=self._run, name=f"session-{session_id}", daemon=True)
+        self._thread.start()
+
+    # -- state ---------------------------------------------------------------------------------------------
+
+    def _build(self) -> None:
+        self.mesh = self._make_mesh()
+        self.engine = TearEngine(self.mesh, width=self.width)
+        lo = self.mesh.vertex_pos[: self.mesh.vertex_count].min(axis=0)
+        hi = self.mesh.vertex_pos[: self.mesh.vertex_count].max(axis=0)
+        self._centre, self._size = (lo + hi) / 2, float((hi - lo).max())
+        self.published = Mirror(self._snapshot_of_mesh())
+
+    def _snapshot_of_mesh(self) -> Snapshot:
+        faces = self.mesh.alive_faces()
+        pos = self.mesh.vertex_pos[: self.mesh.vertex_count].astype(np.float32)
+        fv = self.mesh.face_vert[faces].astype(np.uint32)
+        return Snapshot(self.id, self.seq, self.mesh.version, pos, faces.astype(np.uint32), fv,
+                        dg.full_digest(pos, faces, fv), tuple(self.transform.ravel()))
+
+    def snapshot(self) -> Snapshot:
+        m = self.published
+        ids = np.flatnonzero(m.face_alive).astype(np.uint32)
+        return Snapshot(self.id, m.seq, m.version, m.positions[: m.vertex_count].copy(), ids,
+                        m.face_vert[ids].copy(), m.digest, tuple(self.transform.ravel()))
+
+    # -- the worker ----------------------------------------------------------------------------------------
+
+    def submit(self, fn: Callable[[], None]) -> None:
+        """Run ``fn`` on this session's worker, after everything submitted before it."""
+        self.last_activity = time.monotonic()
+        self._queue.put(fn)
+
+    def stop(self) -> None:
+        self._queue.put(None)
+
+    def join_worker(self, timeout: float = 5.0) -> None:
+        self._thread.join(timeout)
+
+    def _run(self) -> None:
+        while True:
+            fn = self._queue.get()
+            if fn is None:
+                return
+            try:
+                fn()
+            except Exception:  # a bug must not kill the session's worker
+                log.exception("session %s: work item failed", self.id)
+
+    # -- operations (run on the worker) -----------------------------------------------------------------------
+
+    def set_transform(self, values) -> None:
+        m = check_transform(values)
+        self.transform = m
+        self._inverse = np.linalg.inv(m)
+        self._qinv = _quat_from_matrix(self._inverse[:3, :3])
+
+    def handle_pose(self, pose: Pose) -> Error | None:
+        """Tear for one pose and publish its delta (active poses only). Returns an error, or None."""
+        p_mesh = self._inverse[:3, :3] @ np.asarray(pose.p) + self._inverse[:3, 3]
+        if np.linalg.norm(p_mesh - self._centre) > self.limits.max_pose_distance * self._size:
+            return Error("bad_pose", f"pose {pose.seq} of {pose.client} is more than "
+                         f"{self.limits.max_pose_distance:g} tissue sizes from the tissue", f"pose/{pose.seq}")
+        if pose.tool != "scalpel":
+            return Error("unknown_tool", f"tool {pose.tool!r} is not supported yet", f"pose/{pose.seq}")
+        q = np.asarray(pose.q, np.float64)
+        q_mesh = _quat_mul(self._qinv, q / np.linalg.norm(q))
+        tip, end = blade_segment(p_mesh, q_mesh, self.blades.get(pose.client, self.blade_length))
+        if not pose.active:
+            self.engine.end_stroke(pose.client)
+            return None
+        if self.mesh.vertex_count > self.limits.max_vertices:
+            self.engine.end_stroke(pose.client)
+            record = None
+            err = Error("vertex_cap", f"session {self.id} reached its cap of {self.limits.max_vertices} "
+                        "vertices; it tears no more", f"pose/{pose.seq}")
+        else:
+            record = self.engine.step(BladeSample(tip, end, True), key=pose.client).record
+            err = None
+        self._publish_delta(record, pose)
+        return err
+
+    def _publish_delta(self, record, pose: Pose) -> None:
+        if record is None or record.is_empty:
+            fields = dict(vertex_ids=_EMPTY_U4, vertex_pos=_EMPTY_F4x3, face_removed=_EMPTY_U4,
+                          face_ids=_EMPTY_U4, face_vert=_EMPTY_U4x3)
+            version = self.mesh.version
+        else:
+            fields = dict(vertex_ids=record.vertex_ids.astype(np.uint32),
+                          vertex_pos=record.vertex_pos.astype(np.float32),
+                          face_removed=record.face_removed.astype(np.uint32),
+                          face_ids=record.face_ids.astype(np.uint32),
+                          face_vert=record.face_vert.astype(np.uint32))
+            version = record.version
+        self._emit(fields, version, pose.client, pose.seq, pose.t)
+
+    def _emit(self, fields: dict, version: int, client: str, pose_seq: int, pose_t: float,
+              moved_ids=_EMPTY_U4, moved_pos=_EMPTY_F4x3) -> Delta:
+        draft = Delta(self.id, self.seq + 1, self.seq, version, moved_ids=moved_ids, moved_pos=moved_pos,
+                      digest=0, client=client, pose_seq=pose_seq, pose_t=pose_t, **fields)
+        self.published.apply(draft)  # the same code a headset runs; gives the digest
+        delta = Delta(**{**draft.__dict__, "digest": self.published.digest})
+        self.seq = delta.seq
+        self._publish(delta.encode())
+        return delta
+
+    def reset(self, client: str) -> None:
+        """Back to the initial tissue, published as one delta that replaces every face."""
+        old = self.published
+        live = np.flatnonzero(old.face_alive).astype(np.uint32)
+        self.mesh = self._make_mesh()
+        self.engine = TearEngine(self.mesh, width=self.width)
+        faces = self.mesh.alive_faces()
+        n = self.mesh.vertex_count
+        pos = self.mesh.vertex_pos[:n].astype(np.float32)
+        changed = np.flatnonzero((old.positions[:n] != pos).any(axis=1)).astype(np.uint32)
+        fields = dict(vertex_ids=_EMPTY_U4, vertex_pos=_EMPTY_F4x3, face_removed=live,
+                      face_ids=faces.astype(np.uint32), face_vert=self.mesh.face_vert[faces].astype(np.uint32))
+        # the fresh mesh's later vertices reuse slots the mirror already has: that is fine, they are
+        # rewritten (as new vertices of a later delta) before any face uses them
+        self.mesh.version = old.version + 1
+        self._emit(fields, self.mesh.version, client, 0, 0.0, moved_ids=changed, moved_pos=pos[changed])
