@@ -25,7 +25,7 @@ class ServerError(RuntimeError):
 
 
 class LaceroClient:
-    def __init__(self, zsession: zenoh.Session, session_id: str, client_id: str):
+    def __init__(self, zsession: zenoh.Session, session_id: str, client_id: str, watch_others: bool = False):
         self.z = zsession
         self.session_id = keys.check_id(session_id, "session id")
         self.client_id = keys.check_id(client_id, "client id")
@@ -36,7 +36,10 @@ class LaceroClient:
         self._pose_pub = self.z.declare_publisher(keys.pose(session_id, client_id),
                                                   congestion_control=zenoh.CongestionControl.BLOCK, express=True)
         self._delta_sub = self.z.declare_subscriber(keys.delta(session_id), self._on_delta)
-        self._pose_sub = self.z.declare_subscriber(keys.poses(session_id), self._on_pose)
+        # other clients' tool poses (a trainee watching the instructor's scalpel); off unless asked for, since
+        # the subscription also brings back this client's own poses
+        self._pose_sub = (self.z.declare_subscriber(keys.poses(session_id), self._on_pose)
+                          if watch_others else None)
 
     def _on_delta(self, sample: zenoh.Sample) -> None:
         data = sample.payload.to_bytes()
@@ -103,6 +106,8 @@ class LaceroClient:
 
     def close(self) -> None:
         for decl in (self._pose_pub, self._delta_sub, self._pose_sub):
+            if decl is None:
+                continue
             try:
                 decl.undeclare()
             except Exception:

@@ -34,6 +34,8 @@ class ReplayStats:
     resyncs: int = 0
     duplicates: int = 0
     latency_ms: list = field(default_factory=list)
+    arrival_ms: list = field(default_factory=list)  # pose sent -> delta received by the zenoh callback
+    server_ms: list = field(default_factory=list)  # the server's own time, as the delta reports it
     answered: set = field(default_factory=set)
 
 
@@ -58,11 +60,11 @@ class Replayer:
                     arrived, data = q.get(timeout=timeout)
             except Exception:
                 return
-            self._apply(data)
+            self._apply(data, arrived)
             if block_until is not None and self.all_answered():
                 return
 
-    def _apply(self, data: bytes) -> None:
+    def _apply(self, data: bytes, arrived: float) -> None:
         try:
             delta = self.client.decode_delta(data)
         except ProtocolError:
@@ -82,13 +84,15 @@ class Replayer:
         self.stats.deltas += 1
         if not ok:
             self.stats.mismatches += 1
-        self._answered(delta, now)
+        self._answered(delta, now, arrived)
 
-    def _answered(self, delta: Delta, now: float) -> None:
+    def _answered(self, delta: Delta, now: float, arrived: float) -> None:
         if delta.client == self.client.client_id and delta.pose_seq in self.sent:
             if delta.pose_seq not in self.stats.answered:
                 self.stats.answered.add(delta.pose_seq)
                 self.stats.latency_ms.append((now - self.sent[delta.pose_seq]) * 1e3)
+                self.stats.arrival_ms.append((arrived - self.sent[delta.pose_seq]) * 1e3)
+                self.stats.server_ms.append(delta.server_us / 1e3)
 
     def _resync(self) -> None:
         self.stats.resyncs += 1
@@ -129,6 +133,10 @@ def replay(client: LaceroClient, gesture: Gesture, mirror: Mirror, speed: float 
         "deltas": st.deltas,
         "latency_ms": {"p50": round(nearest_rank(lat, 50), 3), "p99": round(nearest_rank(lat, 99), 3),
                        "max": round(max(lat), 3) if lat else 0.0},
+        "arrival_ms": {"p50": round(nearest_rank(st.arrival_ms, 50), 3),
+                       "p99": round(nearest_rank(st.arrival_ms, 99), 3)},
+        "server_ms": {"p50": round(nearest_rank(st.server_ms, 50), 3),
+                      "p99": round(nearest_rank(st.server_ms, 99), 3)},
         "bytes_up": client.bytes_up,
         "bytes_down": client.bytes_down,
         "mismatches": st.mismatches,

@@ -72,6 +72,25 @@ def sub(a: int, b: int) -> int:
     return (a - b) & 0xFFFFFFFFFFFFFFFF
 
 
+def signed_total(vertex_slots, pos32, face_slots, face_vert, negative) -> int:
+    """Sum modulo 2**64 of vertex terms and face terms in one pass, each row subtracted where ``negative``
+    (one bool per vertex row, then per face row) is set. This is the per-delta update in a few array ops."""
+    nv, nf = len(vertex_slots), len(face_slots)
+    words = np.empty((nv + nf, 4), np.uint64)
+    words[:nv, 0] = np.asarray(vertex_slots, np.uint64) ^ VERTEX_KEY
+    words[:nv, 1:] = np.ascontiguousarray(pos32, dtype="<f4").view("<u4")
+    words[nv:, 0] = np.asarray(face_slots, np.uint64) ^ FACE_KEY
+    words[nv:, 1:] = face_vert
+    with np.errstate(over="ignore"):
+        h = _mix(words[:, 0])
+        h = _mix(h ^ words[:, 1])
+        h = _mix(h ^ words[:, 2])
+        h = _mix(h ^ words[:, 3])
+        plus = int(h[~negative].sum(dtype=np.uint64))
+        minus = int(h[negative].sum(dtype=np.uint64))
+    return (plus - minus) & 0xFFFFFFFFFFFFFFFF
+
+
 def full_digest(pos32: np.ndarray, face_slots: np.ndarray, face_vert: np.ndarray) -> int:
     """The digest from scratch: vertex slots 0 .. len(pos32)-1 and the given live faces."""
     return add(total(vertex_terms(np.arange(len(pos32)), pos32)), total(face_terms(face_slots, face_vert)))

@@ -203,7 +203,8 @@ class Delta(Message):
     FIELDS: ClassVar = (("session", "str"), ("seq", "int"), ("prev", "int"), ("version", "int"),
                         ("vertex_ids", "u4"), ("vertex_pos", "f4x3"), ("face_removed", "u4"),
                         ("face_ids", "u4"), ("face_vert", "u4x3"), ("moved_ids", "u4"), ("moved_pos", "f4x3"),
-                        ("digest", "uint64"), ("client", "str"), ("pose_seq", "int"), ("pose_t", "float"))
+                        ("digest", "uint64"), ("client", "str"), ("pose_seq", "int"), ("pose_t", "float"),
+                        ("server_us", "int"))
     session: str
     seq: int
     prev: int
@@ -219,6 +220,7 @@ class Delta(Message):
     client: str
     pose_seq: int
     pose_t: float
+    server_us: int = 0
 
 
 @_register

@@ -46,49 +46,55 @@ class Mirror:
             self.face_vert, self.face_alive = fv, fa
 
     def apply(self, delta: Delta) -> bool:
-        """Apply a delta that follows this mirror's ``seq``; return whether the digest then matches."""
+        """Apply a delta that follows this mirror's ``seq``; return whether the digest then matches.
+
+        Raises ProtocolError (and changes nothing) for a delta that does not follow, or that does not fit
+        this mirror (a removed face that is not alive, a face on a vertex slot that does not exist, a gap in
+        the vertex slots)."""
         if delta.prev != self.seq:
             raise ProtocolError(f"delta {delta.seq} follows {delta.prev}, the mirror is at {self.seq}", "gap")
-        nv = max(self.vertex_count, int(delta.vertex_ids.max()) + 1 if len(delta.vertex_ids) else 0)
-        nf = int(delta.face_ids.max()) + 1 if len(delta.face_ids) else 0
-        if len(delta.vertex_ids):
-            fresh = np.setdiff1d(np.arange(self.vertex_count, nv), delta.vertex_ids)
-            if len(fresh):
+        count = self.vertex_count
+        vid, mid, rem, fid = delta.vertex_ids, delta.moved_ids, delta.face_removed, delta.face_ids
+        nv = max(count, int(vid.max()) + 1 if len(vid) else 0, int(mid.max()) + 1 if len(mid) else 0)
+        if nv > count:
+            seen = np.zeros(nv - count, bool)
+            for ids in (vid, mid):
+                seen[ids[ids >= count] - count] = True
+            if not seen.all():
                 raise ProtocolError("delta leaves a gap in the vertex slots", "bad_delta")
+        if len(rem) and (rem.max() >= len(self.face_alive) or not self.face_alive[rem].all()):
+            raise ProtocolError("delta removes a face that is not alive", "bad_delta")
+        if len(delta.face_vert) and delta.face_vert.max() >= nv:
+            raise ProtocolError("delta face refers to a vertex slot that does not exist", "bad_delta")
+        nf = int(fid.max()) + 1 if len(fid) else 0
         self._grow(nv, nf)
-        d = self.digest
-        # 1. removed faces
-        rem = delta.face_removed
+        # Terms leaving the state: removed faces, old positions of rewritten vertex slots, faces written over
+        # live ones (after the removals). Terms entering: the written vertices and faces.
+        alive_after_removal = self.face_alive.copy() if len(fid) and len(rem) else self.face_alive
         if len(rem):
-            if rem.max() >= len(self.face_alive) or not self.face_alive[rem].all():
-                raise ProtocolError("delta removes a face that is not alive", "bad_delta")
-            d = dg.sub(d, dg.total(dg.face_terms(rem, self.face_vert[rem])))
-            self.face_alive[rem] = False
-        # 2. vertices: new slots, and moved ones
-        for ids, pos in ((delta.vertex_ids, delta.vertex_pos), (delta.moved_ids, delta.moved_pos)):
-            if not len(ids):
-                continue
-            old = ids[ids < self.vertex_count]
-            if len(old):
-                d = dg.sub(d, dg.total(dg.vertex_terms(old, self.positions[old])))
-            self.positions[ids] = pos
-            self.vertex_count = max(self.vertex_count, int(ids.max()) + 1)
-            d = dg.add(d, dg.total(dg.vertex_terms(ids, self.positions[ids])))
-        # 3. written faces (a face written over a live one replaces it)
-        fid = delta.face_ids
-        if len(fid):
-            if len(delta.face_vert) and delta.face_vert.max() >= self.vertex_count:
-                raise ProtocolError("delta face refers to a vertex slot that does not exist", "bad_delta")
-            live = fid[self.face_alive[fid]]
-            if len(live):
-                d = dg.sub(d, dg.total(dg.face_terms(live, self.face_vert[live])))
-            self.face_vert[fid] = delta.face_vert
-            self.face_alive[fid] = True
-            d = dg.add(d, dg.total(dg.face_terms(fid, delta.face_vert)))
-        self.digest = d
+            alive_after_removal[rem] = False
+        vrows = np.concatenate([vid, mid]) if len(mid) else vid
+        vpos = np.concatenate([delta.vertex_pos, delta.moved_pos]) if len(mid) else delta.vertex_pos
+        old_v = vrows[vrows < count]
+        over = fid[alive_after_removal[fid]] if len(fid) else fid
+        v_slots = np.concatenate([old_v, vrows])
+        v_pos = np.concatenate([self.positions[old_v], vpos.astype(np.float32)])
+        f_slots = np.concatenate([rem, over, fid])
+        f_vert = np.concatenate([self.face_vert[rem], self.face_vert[over], delta.face_vert])
+        negative = np.zeros(len(v_slots) + len(f_slots), bool)
+        negative[: len(old_v)] = True
+        negative[len(v_slots): len(v_slots) + len(rem) + len(over)] = True
+        change = dg.signed_total(v_slots, v_pos, f_slots, f_vert, negative)
+        # apply
+        self.face_alive[rem] = False
+        self.positions[vrows] = vpos
+        self.vertex_count = nv
+        self.face_vert[fid] = delta.face_vert
+        self.face_alive[fid] = True
+        self.digest = dg.add(self.digest, change)
         self.seq = delta.seq
         self.version = delta.version
-        return d == delta.digest
+        return self.digest == delta.digest
 
     def live_faces(self) -> np.ndarray:
         return self.face_vert[self.face_alive]

@@ -93,6 +93,7 @@ class Server:
                                      key))
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
+        received = time.perf_counter()
         key = str(sample.key_expr)
         try:
             sid, _, client = keys.parse(key)
@@ -108,7 +109,7 @@ class Server:
             return
 
         def work():
-            err = session.handle_pose(msg)
+            err = session.handle_pose(msg, received)
             if err is not None:
                 log.warning("session %s: %s", sid, err.message)
         session.submit(work)
@@ -178,9 +179,9 @@ class Server:
         def joined():
             session.clients.add(msg.client)
             session.blades[msg.client] = msg.blade_length
-            m = session.published
-            self._reply(query, Joined(sid, msg.client, m.seq, m.version, session.width, m.vertex_count,
-                                      int(m.face_alive.sum()), tuple(session.transform.ravel())))
+            self._reply(query, Joined(sid, msg.client, session.seq, session.mesh.version, session.width,
+                                      session.mesh.vertex_count, session.face_count,
+                                      tuple(session.transform.ravel())))
         session.submit(joined)
 
     def _mesh_factory(self, name):
@@ -208,13 +209,12 @@ class Server:
             except ValueError as exc:
                 self._reply(query, Error("bad_transform", str(exc), str(query.key_expr)))
                 return
-        m = session.published
-        self._reply(query, Ack(session.id, msg.op, m.seq, m.version))
+        self._reply(query, Ack(session.id, msg.op, session.seq, session.mesh.version))
 
     def _close(self, query, sid: str, msg: Control) -> None:
         session = self._remove(sid)
         if session is not None:
-            self._reply(query, Ack(sid, "close", session.seq, session.published.version))
+            self._reply(query, Ack(sid, "close", session.seq, session.mesh.version))
         else:
             self._reply(query, Error("unknown_session", f"no session {sid!r}", str(query.key_expr)))
 

@@ -1,9 +1,10 @@
-"""One tissue session: its mesh and tear engine, the state it has published, and its own worker thread.
+"""One tissue session: its mesh and tear engine, its published digest, and its own worker thread.
 
-Zenoh callbacks only put work on the session's queue; the worker tears, builds the delta from the change
-record, applies it to the session's *published state* (a :class:`~lacero_protocol.mirror.Mirror`, the same
-code a headset runs) to get the digest, and publishes it at once. Snapshots are served by the same worker,
-so a snapshot is always current at the delta sequence number it names.
+Zenoh callbacks only put work on the session's queue; the worker tears, turns the change record into the
+delta, updates the digest from the record alone (O(delta), with numba twins of the protocol's digest) and
+publishes the delta at once. Snapshots are served by the same worker, so a snapshot is always current at
+the delta sequence number it names. What a client renders is exactly the mesh's vertex slots (as float32)
+and live faces, so the server's own state is what the digest covers.
 """
 
 from __future__ import annotations
@@ -18,13 +19,13 @@ from typing import Callable
 
 import numpy as np
 
-from lacero_protocol.messages import IDENTITY, Delta, Error, Pose, ProtocolError, Snapshot
-from lacero_protocol.mirror import Mirror
+from lacero_protocol import digest as dg
+from lacero_protocol.messages import IDENTITY, Delta, Error, Pose, Snapshot
 
 from ..mesh.tissue import TissueMesh
 from ..tear.blade import blade_segment
 from ..tear.engine import BladeSample, TearEngine
-from lacero_protocol import digest as dg
+from .digest import face_total, vertex_total
 
 log = logging.getLogger(__name__)
 
@@ -92,24 +93,33 @@ class Session:
 
     def _build(self) -> None:
         self.mesh = self._make_mesh()
-        self.engine = TearEngine(self.mesh, width=self.width)
+        self.engine = TearEngine(self.mesh, width=self.width, before_apply=self._before_apply)
         lo = self.mesh.vertex_pos[: self.mesh.vertex_count].min(axis=0)
         hi = self.mesh.vertex_pos[: self.mesh.vertex_count].max(axis=0)
         self._centre, self._size = (lo + hi) / 2, float((hi - lo).max())
-        self.published = Mirror(self._snapshot_of_mesh())
+        self.digest = self._full_digest()
+        self._leaving = 0
 
-    def _snapshot_of_mesh(self) -> Snapshot:
+    def _full_digest(self) -> int:
         faces = self.mesh.alive_faces()
-        pos = self.mesh.vertex_pos[: self.mesh.vertex_count].astype(np.float32)
-        fv = self.mesh.face_vert[faces].astype(np.uint32)
-        return Snapshot(self.id, self.seq, self.mesh.version, pos, faces.astype(np.uint32), fv,
-                        dg.full_digest(pos, faces, fv), tuple(self.transform.ravel()))
+        return dg.add(vertex_total(np.arange(self.mesh.vertex_count), self.positions32()),
+                      face_total(faces, self.mesh.face_vert[faces]))
+
+    def positions32(self) -> np.ndarray:
+        return self.mesh.vertex_pos[: self.mesh.vertex_count].astype(np.float32)
+
+    def _before_apply(self, record) -> None:
+        # the removed faces' terms, while their slots still hold them
+        self._leaving = face_total(record.face_removed, self.mesh.face_vert[record.face_removed])
 
     def snapshot(self) -> Snapshot:
-        m = self.published
-        ids = np.flatnonzero(m.face_alive).astype(np.uint32)
-        return Snapshot(self.id, m.seq, m.version, m.positions[: m.vertex_count].copy(), ids,
-                        m.face_vert[ids].copy(), m.digest, tuple(self.transform.ravel()))
+        faces = self.mesh.alive_faces()
+        return Snapshot(self.id, self.seq, self.mesh.version, self.positions32(), faces.astype(np.uint32),
+                        self.mesh.face_vert[faces].astype(np.uint32), self.digest, tuple(self.transform.ravel()))
+
+    @property
+    def face_count(self) -> int:
+        return self.mesh.face_count
 
     # -- the worker ----------------------------------------------------------------------------------------
 
@@ -142,8 +152,12 @@ class Session:
         self._inverse = np.linalg.inv(m)
         self._qinv = _quat_from_matrix(self._inverse[:3, :3])
 
-    def handle_pose(self, pose: Pose) -> Error | None:
-        """Tear for one pose and publish its delta (active poses only). Returns an error, or None."""
+    def handle_pose(self, pose: Pose, received: float | None = None) -> Error | None:
+        """Tear for one pose and publish its delta (active poses only). Returns an error, or None.
+
+        ``received`` (time.perf_counter() when the pose arrived) lets the delta say how long the server
+        took, for latency dashboards."""
+        self._received = received
         p_mesh = self._inverse[:3, :3] @ np.asarray(pose.p) + self._inverse[:3, 3]
         if np.linalg.norm(p_mesh - self._centre) > self.limits.max_pose_distance * self._size:
             return Error("bad_pose", f"pose {pose.seq} of {pose.client} is more than "
@@ -171,39 +185,49 @@ class Session:
         if record is None or record.is_empty:
             fields = dict(vertex_ids=_EMPTY_U4, vertex_pos=_EMPTY_F4x3, face_removed=_EMPTY_U4,
                           face_ids=_EMPTY_U4, face_vert=_EMPTY_U4x3)
-            version = self.mesh.version
         else:
-            fields = dict(vertex_ids=record.vertex_ids.astype(np.uint32),
-                          vertex_pos=record.vertex_pos.astype(np.float32),
+            pos32 = record.vertex_pos.astype(np.float32)
+            fields = dict(vertex_ids=record.vertex_ids.astype(np.uint32), vertex_pos=pos32,
                           face_removed=record.face_removed.astype(np.uint32),
                           face_ids=record.face_ids.astype(np.uint32),
                           face_vert=record.face_vert.astype(np.uint32))
-            version = record.version
-        self._emit(fields, version, pose.client, pose.seq, pose.t)
+            entering = dg.add(vertex_total(record.vertex_ids, pos32), face_total(record.face_ids, record.face_vert))
+            self.digest = dg.sub(dg.add(self.digest, entering), self._leaving)
+        self._emit(fields, pose.client, pose.seq, pose.t)
 
-    def _emit(self, fields: dict, version: int, client: str, pose_seq: int, pose_t: float,
-              moved_ids=_EMPTY_U4, moved_pos=_EMPTY_F4x3) -> Delta:
-        draft = Delta(self.id, self.seq + 1, self.seq, version, moved_ids=moved_ids, moved_pos=moved_pos,
-                      digest=0, client=client, pose_seq=pose_seq, pose_t=pose_t, **fields)
-        self.published.apply(draft)  # the same code a headset runs; gives the digest
-        delta = Delta(**{**draft.__dict__, "digest": self.published.digest})
+    def _emit(self, fields: dict, client: str, pose_seq: int, pose_t: float, moved_ids=_EMPTY_U4,
+              moved_pos=_EMPTY_F4x3) -> None:
+        received = getattr(self, "_received", None)
+        server_us = int((time.perf_counter() - received) * 1e6) if received is not None else 0
+        delta = Delta(self.id, self.seq + 1, self.seq, self.mesh.version, moved_ids=moved_ids,
+                      moved_pos=moved_pos, digest=self.digest, client=client, pose_seq=pose_seq, pose_t=pose_t,
+                      server_us=server_us, **fields)
         self.seq = delta.seq
         self._publish(delta.encode())
-        return delta
 
     def reset(self, client: str) -> None:
-        """Back to the initial tissue, published as one delta that replaces every face."""
-        old = self.published
-        live = np.flatnonzero(old.face_alive).astype(np.uint32)
-        self.mesh = self._make_mesh()
-        self.engine = TearEngine(self.mesh, width=self.width)
-        faces = self.mesh.alive_faces()
-        n = self.mesh.vertex_count
-        pos = self.mesh.vertex_pos[:n].astype(np.float32)
-        changed = np.flatnonzero((old.positions[:n] != pos).any(axis=1)).astype(np.uint32)
+        """Back to the initial tissue, published as one delta that replaces every face.
+
+        Vertex slots are never taken back (a client's mirror keeps them), so the fresh mesh keeps the old
+        slots beyond its own vertices as unreferenced ones and new vertices go after them."""
+        old_mesh = self.mesh
+        old_count, old_version = old_mesh.vertex_count, old_mesh.version
+        live = old_mesh.alive_faces().astype(np.uint32)
+        old_pos32 = self.positions32()
+        self._build()
+        mesh = self.mesh
+        n = mesh.vertex_count
+        if old_count > n:
+            if old_count > mesh.vertex_capacity:
+                mesh._grow_vertices(old_count)
+            mesh.vertex_pos[n:old_count] = old_mesh.vertex_pos[n:old_count]
+            mesh.vertex_count = old_count
+        mesh.version = old_version + 1
+        pos32 = self.positions32()
+        changed = np.flatnonzero((old_pos32[: len(pos32)] != pos32[: len(old_pos32)]).any(axis=1))
+        faces = mesh.alive_faces()
+        self.digest = self._full_digest()
+        self._received = None
         fields = dict(vertex_ids=_EMPTY_U4, vertex_pos=_EMPTY_F4x3, face_removed=live,
-                      face_ids=faces.astype(np.uint32), face_vert=self.mesh.face_vert[faces].astype(np.uint32))
-        # the fresh mesh's later vertices reuse slots the mirror already has: that is fine, they are
-        # rewritten (as new vertices of a later delta) before any face uses them
-        self.mesh.version = old.version + 1
-        self._emit(fields, self.mesh.version, client, 0, 0.0, moved_ids=changed, moved_pos=pos[changed])
+                      face_ids=faces.astype(np.uint32), face_vert=mesh.face_vert[faces].astype(np.uint32))
+        self._emit(fields, client, 0, 0.0, moved_ids=changed.astype(np.uint32), moved_pos=pos32[changed])

@@ -55,13 +55,16 @@ class TearEngine:
         mesh: the tissue to tear (changed in place, only through change records).
         width: gap width in mesh units; 0 splits the mesh along the cut, > 0 removes the gap.
         tolerances: defaults to :meth:`Tolerances.for_extent` of the mesh.
+        before_apply: called with each change record just before it is applied (the mesh still as it was).
     """
 
-    def __init__(self, mesh: TissueMesh, width: float = 0.0, tolerances: Tolerances | None = None):
+    def __init__(self, mesh: TissueMesh, width: float = 0.0, tolerances: Tolerances | None = None,
+                 before_apply=None):
         if not (width >= 0.0 and np.isfinite(width)):
             raise ValueError(f"width must be a finite number >= 0, got {width!r}")
         self.mesh = mesh
         self.width = float(width)
+        self.before_apply = before_apply
         self.tol = tolerances or Tolerances.for_extent(mesh.extent())
         faces = mesh.alive_faces()
         fv = mesh.face_vert[faces]
@@ -175,6 +178,8 @@ class TearEngine:
             face_root=self._out_froot[:nout].astype(np.int32),
             face_bary=self._out_fbary[:nout].copy(),
         )
+        if self.before_apply is not None:
+            self.before_apply(record)
         m.apply(record)
         self.grid.insert(m.vertex_pos, m.face_vert, m.face_alive, fids)
         if nlip:

@@ -22,4 +22,7 @@ def warm_up() -> float:
             tip = np.array([x, 0.001 * x, -0.003])
             engine.step(BladeSample(tip, tip + np.array([0.0, 0.0, 0.01]), True))
         engine.open(0.0005)
+    from ..service.digest import face_total, vertex_total
+    vertex_total(np.arange(len(pos)), pos.astype(np.float32))
+    face_total(np.arange(len(faces)), faces.astype(np.uint32))
     return (time.perf_counter() - t0) * 1e3

@@ -1,0 +1,59 @@
+"""The state digest of protocol/PROTOCOL.md as numba kernels, for the server's per-delta update.
+
+Bit for bit the same function as ``lacero_protocol.digest`` (the numpy reference a client runs); a parity
+test holds them together.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from lacero_protocol.digest import FACE_KEY, VERTEX_KEY
+
+_VK = np.uint64(VERTEX_KEY)
+_FK = np.uint64(FACE_KEY)
+
+
+@njit(cache=True, nogil=True)
+def _mix(z):
+    z = z ^ (z >> np.uint64(30))
+    z = z * np.uint64(0xBF58476D1CE4E5B9)
+    z = z ^ (z >> np.uint64(27))
+    z = z * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
+
+
+@njit(cache=True, nogil=True)
+def _term(key, w0, w1, w2, w3):
+    h = _mix(key ^ w0)
+    h = _mix(h ^ w1)
+    h = _mix(h ^ w2)
+    return _mix(h ^ w3)
+
+
+@njit(cache=True, nogil=True)
+def vertex_sum(slots, pos32_bits):
+    """Sum of vertex terms; pos32_bits: uint32 (n, 3), the float32 bit patterns."""
+    acc = np.uint64(0)
+    for i in range(slots.shape[0]):
+        acc += _term(_VK, np.uint64(slots[i]), np.uint64(pos32_bits[i, 0]), np.uint64(pos32_bits[i, 1]),
+                     np.uint64(pos32_bits[i, 2]))
+    return acc
+
+
+@njit(cache=True, nogil=True)
+def face_sum(slots, face_vert):
+    acc = np.uint64(0)
+    for i in range(slots.shape[0]):
+        acc += _term(_FK, np.uint64(slots[i]), np.uint64(face_vert[i, 0]), np.uint64(face_vert[i, 1]),
+                     np.uint64(face_vert[i, 2]))
+    return acc
+
+
+def vertex_total(slots: np.ndarray, pos32: np.ndarray) -> int:
+    return int(vertex_sum(slots, np.ascontiguousarray(pos32, np.float32).view(np.uint32)))
+
+
+def face_total(slots: np.ndarray, face_vert: np.ndarray) -> int:
+    return int(face_sum(slots, face_vert))
