@@ -71,6 +71,8 @@ def _check(kind: str, name: str, ftype: str, value):
         if not isinstance(value, bool):
             raise ProtocolError(f"{where} must be true or false")
         return value
+    if ftype.endswith("?") and ftype.startswith("vec"):
+        return None if value is None else _check(kind, name, ftype[:-1], value)
     if ftype.startswith("vec"):
         n = int(ftype[3:])
         if not isinstance(value, (list, tuple)) or len(value) != n:
@@ -81,8 +83,6 @@ def _check(kind: str, name: str, ftype: str, value):
                 raise ProtocolError(f"{where} must hold {n} finite numbers")
             out.append(float(x))
         return tuple(out)
-    if ftype == "vec16?":
-        return None if value is None else _check(kind, name, "vec16", value)
     raise AssertionError(ftype)
 
 
@@ -91,7 +91,7 @@ def _to_wire(ftype: str, value):
         dtype, cols = _ARRAY[ftype]
         arr = np.ascontiguousarray(value, dtype=dtype)
         return arr.tobytes()
-    if ftype.startswith("vec") and value is not None:
+    if ftype.startswith("vec") and value is not None:  # numbers as msgpack float 64
         return [float(x) for x in value]
     if ftype == "float":
         return float(value)

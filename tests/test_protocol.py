@@ -1,0 +1,217 @@
+"""Protocol v1: golden vectors both ways, round trips, malformed input, the digest and the mirror."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from lacero_protocol import digest as dg
+from lacero_protocol import messages as M
+from lacero_protocol.mirror import Mirror
+
+VECTORS = Path(__file__).resolve().parents[1] / "protocol" / "vectors"
+NAMES = sorted(p.stem for p in VECTORS.glob("*.msgpack"))
+_ARRAY_DTYPES = {"f4x3": np.float32, "u4": np.uint32, "u4x3": np.uint32}
+
+
+def from_description(desc: dict) -> M.Message:
+    """Build a message from its JSON description, independently of decode()."""
+    cls = M._KINDS[desc["kind"]]
+    values = {}
+    for name, ftype in cls.FIELDS:
+        v = desc[name]
+        if ftype in _ARRAY_DTYPES:
+            arr = np.array(v["rows"], dtype=_ARRAY_DTYPES[ftype])
+            values[name] = arr.reshape(-1, 3) if ftype.endswith("x3") else arr.reshape(-1)
+        elif name == "digest":
+            values[name] = v["uint64"]
+        elif isinstance(v, list):
+            values[name] = tuple(v)
+        else:
+            values[name] = v
+    return cls(**values)
+
+
+def same(a: M.Message, b: M.Message) -> bool:
+    if type(a) is not type(b):
+        return False
+    for name, _ in a.FIELDS:
+        x, y = getattr(a, name), getattr(b, name)
+        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+            if not np.array_equal(np.asarray(x), np.asarray(y)):
+                return False
+        elif x != y:
+            return False
+    return True
+
+
+def test_every_message_kind_has_a_vector():
+    kinds = {json.loads((VECTORS / f"{n}.json").read_text())["kind"] for n in NAMES}
+    assert kinds == set(M._KINDS)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_golden_vector_decodes_to_its_description(name):
+    data = (VECTORS / f"{name}.msgpack").read_bytes()
+    desc = json.loads((VECTORS / f"{name}.json").read_text())
+    assert same(M.decode(data), from_description(desc))
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_golden_vector_description_encodes_to_its_bytes(name):
+    desc = json.loads((VECTORS / f"{name}.json").read_text())
+    assert from_description(desc).encode() == (VECTORS / f"{name}.msgpack").read_bytes()
+
+
+def test_vectors_are_what_the_generator_makes(tmp_path):
+    subprocess.run([sys.executable, str(VECTORS / "generate.py"), str(tmp_path)], check=True)
+    for p in VECTORS.iterdir():
+        if p.suffix in (".json", ".msgpack"):
+            assert (tmp_path / p.name).read_bytes() == p.read_bytes(), p.name
+
+
+def test_digest_vector_and_the_golden_delta_update():
+    d = json.loads((VECTORS / "digest.json").read_text())
+    pos = np.array(d["positions_float32"], np.float32)
+    terms_v = dg.vertex_terms(np.arange(len(pos)), pos)
+    assert [f"{int(t):016x}" for t in terms_v] == d["vertex_terms_hex"]
+    assert f"{dg.full_digest(pos, np.array(d['face_ids']), np.array(d['faces'])):016x}" == d["digest_hex"]
+    snap = M.decode((VECTORS / "snapshot.msgpack").read_bytes())
+    mirror = Mirror(snap)
+    assert mirror.apply(M.decode((VECTORS / "delta.msgpack").read_bytes()))
+    assert mirror.digest == mirror.full_digest()
+    assert mirror.apply(M.decode((VECTORS / "delta_empty.msgpack").read_bytes()))
+
+
+def test_digest_reference_in_plain_python():
+    """The digest spelled out with Python integers, straight from PROTOCOL.md."""
+    mask = (1 << 64) - 1
+
+    def mix(z):
+        z ^= z >> 30
+        z = (z * 0xBF58476D1CE4E5B9) & mask
+        z ^= z >> 27
+        z = (z * 0x94D049BB133111EB) & mask
+        return z ^ (z >> 31)
+
+    def chain(key, words):
+        h = mix(key ^ words[0])
+        for w in words[1:]:
+            h = mix(h ^ w)
+        return h
+
+    rng = np.random.default_rng(5)
+    pos = rng.normal(size=(20, 3)).astype(np.float32)
+    faces = rng.integers(0, 20, size=(15, 3)).astype(np.uint32)
+    slots = rng.choice(100, 15, replace=False).astype(np.uint32)
+    bits = pos.view("<u4")
+    expect = 0
+    for i in range(20):
+        expect = (expect + chain(0x9E3779B97F4A7C15, [i, *map(int, bits[i])])) & mask
+    for s, f in zip(slots, faces):
+        expect = (expect + chain(0xD1B54A32D192ED03, [int(s), *map(int, f)])) & mask
+    assert dg.full_digest(pos, slots, faces) == expect
+
+
+def test_server_digest_kernels_match_the_protocol_digest():
+    from lacero_server.service.digest import face_total, vertex_total
+    rng = np.random.default_rng(9)
+    pos = rng.normal(size=(300, 3)).astype(np.float32)
+    faces = rng.integers(0, 300, size=(500, 3)).astype(np.uint32)
+    slots = np.arange(500, dtype=np.uint32) * 3
+    assert dg.add(vertex_total(np.arange(300), pos), face_total(slots, faces)) == dg.full_digest(pos, slots, faces)
+
+
+def test_round_trips_of_every_vector():
+    for name in NAMES:
+        msg = M.decode((VECTORS / f"{name}.msgpack").read_bytes())
+        assert M.decode(msg.encode()).encode() == msg.encode()
+
+
+def _raw(**body):
+    return msgpack.packb(body, use_bin_type=True)
+
+
+@pytest.mark.parametrize("data,code", [
+    (b"\xc1\x00garbage", "bad_message"),
+    (msgpack.packb([1, 2, 3]), "bad_message"),
+    (_raw(v=2, kind="pose"), "bad_version"),
+    (_raw(v=True, kind="pose"), "bad_version"),
+    (_raw(v=1, kind="teleport"), "unknown_kind"),
+    (_raw(v=1, kind="pose", client="c", seq=1, t=0.0, tool="scalpel", p=[0, 0, float("nan")], q=[0, 0, 0, 1],
+          active=True), "bad_message"),
+    (_raw(v=1, kind="pose", client="c", seq=1, t=0.0, tool="scalpel", p=[0, 0, 0], q=[0, 0, 0, 0],
+          active=True), "bad_pose"),
+    (_raw(v=1, kind="pose", client="c", seq=-1, t=0.0, tool="scalpel", p=[0, 0, 0], q=[0, 0, 0, 1],
+          active=True), "bad_message"),
+    (_raw(v=1, kind="pose", client="c", seq=1, t=0.0, tool="scalpel", p=[0, 0], q=[0, 0, 0, 1], active=True),
+     "bad_message"),
+    (_raw(v=1, kind="pose", client="c", seq=1, t=0.0, tool="scalpel", p=[0, 0, 0], q=[0, 0, 0, 1]),
+     "bad_message"),
+    (_raw(v=1, kind="join", client="c", mesh=None, width=-1.0, blade_length=0.02), "bad_message"),
+    (_raw(v=1, kind="control", client="c", op="explode"), "bad_message"),
+    (_raw(v=1, kind="control", client="c", op="set_transform", transform=None), "bad_message"),
+])
+def test_malformed_messages_raise_one_protocol_error(data, code):
+    with pytest.raises(M.ProtocolError) as err:
+        M.decode(data)
+    assert err.value.code == code
+
+
+def test_binary_arrays_are_checked_for_dtype_and_shape():
+    snap = M.decode((VECTORS / "snapshot.msgpack").read_bytes())
+    body = msgpack.unpackb(snap.encode(), raw=False)
+    bad = dict(body, positions=body["positions"][:-1])  # not a whole number of float32 x 3 rows
+    with pytest.raises(M.ProtocolError, match="positions"):
+        M.decode(msgpack.packb(bad, use_bin_type=True))
+    nan = np.array([[math.nan, 0, 0]] * 4, np.float32).tobytes()
+    with pytest.raises(M.ProtocolError, match="NaN"):
+        M.decode(msgpack.packb(dict(body, positions=nan), use_bin_type=True))
+    rows = dict(body, face_ids=np.zeros(3, np.uint32).tobytes())
+    with pytest.raises(M.ProtocolError, match="face_vert"):
+        M.decode(msgpack.packb(rows, use_bin_type=True))
+
+
+def test_size_cap():
+    with pytest.raises(M.ProtocolError) as err:
+        M.decode(b"\x00" * 2000, max_bytes=1000)
+    assert err.value.code == "too_large"
+
+
+def test_unknown_fields_are_ignored():
+    body = msgpack.unpackb((VECTORS / "pose.msgpack").read_bytes(), raw=False)
+    body["haptics"] = [1, 2, 3]
+    assert same(M.decode(msgpack.packb(body)), M.decode((VECTORS / "pose.msgpack").read_bytes()))
+
+
+def test_mirror_refuses_a_delta_that_does_not_follow_and_changes_nothing():
+    snap = M.decode((VECTORS / "snapshot.msgpack").read_bytes())
+    delta = M.decode((VECTORS / "delta.msgpack").read_bytes())
+    mirror = Mirror(snap)
+    before = (mirror.digest, mirror.seq, mirror.positions.copy(), mirror.face_vert.copy(), mirror.face_alive.copy())
+    skipped = M.decode((VECTORS / "delta_empty.msgpack").read_bytes())  # seq 2 after 1: a gap here
+    with pytest.raises(M.ProtocolError) as err:
+        mirror.apply(skipped)
+    assert err.value.code == "gap"
+    bad = M.Delta(**{**delta.__dict__, "face_removed": np.array([7], np.uint32)})
+    with pytest.raises(M.ProtocolError):
+        mirror.apply(bad)
+    after = (mirror.digest, mirror.seq, mirror.positions, mirror.face_vert, mirror.face_alive)
+    assert before[0] == after[0] and before[1] == after[1]
+    for x, y in zip(before[2:], after[2:]):
+        assert np.array_equal(x, y)
+
+
+def test_protocol_package_needs_only_numpy_and_msgpack():
+    code = ("import sys, lacero_protocol.messages, lacero_protocol.mirror, lacero_protocol.gesture, "
+            "lacero_protocol.keys, lacero_protocol.zconf, lacero_protocol.change; "
+            "bad = [m for m in sys.modules if m.split('.')[0] in ('numba', 'trimesh', 'zenoh', 'lacero_server')]; "
+            "assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], check=True)
