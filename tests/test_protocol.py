@@ -18,7 +18,8 @@ from lacero_protocol.mirror import Mirror
 
 VECTORS = Path(__file__).resolve().parents[1] / "protocol" / "vectors"
 NAMES = sorted(p.stem for p in VECTORS.glob("*.msgpack"))
-_ARRAY_DTYPES = {"f4x3": np.float32, "u4": np.uint32, "u4x3": np.uint32}
+_ARRAY_DTYPES = {"f4x3": np.float32, "f4x6": np.float32, "f4x9": np.float32, "u4": np.uint32, "u4x3": np.uint32}
+_COLS = {"f4x3": 3, "f4x6": 6, "f4x9": 9}
 
 
 def from_description(desc: dict) -> M.Message:
@@ -29,7 +30,8 @@ def from_description(desc: dict) -> M.Message:
         v = desc[name]
         if ftype in _ARRAY_DTYPES:
             arr = np.array(v["rows"], dtype=_ARRAY_DTYPES[ftype])
-            values[name] = arr.reshape(-1, 3) if ftype.endswith("x3") else arr.reshape(-1)
+            cols = _COLS.get(ftype, 3 if ftype == "u4x3" else 0)
+            values[name] = arr.reshape(-1, cols) if cols else arr.reshape(-1)
         elif name == "digest":
             values[name] = v["uint64"]
         elif isinstance(v, list):

@@ -19,7 +19,7 @@ from lacero_protocol.messages import (IDENTITY, Ack, Control, Delta, Error, Join
                                       SnapshotRequest)
 
 HERE = Path(__file__).resolve().parent
-_DTYPES = {"f4x3": "float32", "u4": "uint32", "u4x3": "uint32"}
+_DTYPES = {"f4x3": "float32", "f4x6": "float32", "f4x9": "float32", "u4": "uint32", "u4x3": "uint32"}
 
 POSITIONS = np.array([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.0, 0.01, 0.0], [0.01, 0.01, -0.0025]], np.float32)
 FACES = np.array([[0, 1, 2], [1, 3, 2]], np.uint32)
@@ -40,6 +40,8 @@ def vectors():
         "joined": Joined("demo", "headset-1", 0, 0, 0.002, 4, 2, IDENTITY),
         "snapshot_request": SnapshotRequest("headset-1"),
         "snapshot": Snapshot("demo", 0, 0, POSITIONS, FACE_IDS, FACES, STATE_DIGEST, IDENTITY),
+        "snapshot_uv": Snapshot("demo", 0, 0, POSITIONS, FACE_IDS, FACES, STATE_DIGEST, IDENTITY,
+                                face_uv=POSITIONS[FACES][:, :, :2].reshape(2, 6) * 100.0),
         "pose": Pose("headset-1", 7, 1765584000.25, "scalpel", (0.005, 0.005, -0.004),
                      (0.7071068, 0.0, 0.0, 0.7071068), True),
         "pose_inactive": Pose("headset-1", 8, 1765584000.261, "scalpel", (0.005, 0.005, 0.01),

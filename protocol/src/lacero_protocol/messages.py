@@ -10,7 +10,7 @@ and a shape implied by the field (``f4x3``: float32 rows of 3; ``u4``: uint32; `
 from __future__ import annotations
 
 import math
-from dataclasses import MISSING, dataclass, fields
+from dataclasses import MISSING, dataclass, field, fields
 from typing import ClassVar
 
 import msgpack
@@ -30,7 +30,11 @@ class ProtocolError(ValueError):
 
 # -- field types ----------------------------------------------------------------------------------------------
 
-_ARRAY = {"f4x3": ("<f4", 3), "u4": ("<u4", 0), "u4x3": ("<u4", 3)}
+_ARRAY = {"f4x3": ("<f4", 3), "f4x6": ("<f4", 6), "f4x9": ("<f4", 9), "u4": ("<u4", 0), "u4x3": ("<u4", 3)}
+
+
+def _none(cols: int):
+    return lambda: np.zeros((0, cols), np.float32)
 
 
 def _check(kind: str, name: str, ftype: str, value):
@@ -165,7 +169,8 @@ class Snapshot(Message):
 
     KIND: ClassVar[str] = "snapshot"
     FIELDS: ClassVar = (("session", "str"), ("seq", "int"), ("version", "int"), ("positions", "f4x3"),
-                        ("face_ids", "u4"), ("face_vert", "u4x3"), ("digest", "uint64"), ("transform", "vec16"))
+                        ("face_ids", "u4"), ("face_vert", "u4x3"), ("digest", "uint64"), ("transform", "vec16"),
+                        ("face_uv", "f4x6"), ("face_normal", "f4x9"))
     session: str
     seq: int
     version: int
@@ -174,6 +179,8 @@ class Snapshot(Message):
     face_vert: np.ndarray
     digest: int
     transform: tuple
+    face_uv: np.ndarray = field(default_factory=_none(6))  # per live face: u, v of its 3 corners, or no rows
+    face_normal: np.ndarray = field(default_factory=_none(9))  # per live face: its 3 corners' normals
 
 
 @_register
@@ -204,7 +211,7 @@ class Delta(Message):
                         ("vertex_ids", "u4"), ("vertex_pos", "f4x3"), ("face_removed", "u4"),
                         ("face_ids", "u4"), ("face_vert", "u4x3"), ("moved_ids", "u4"), ("moved_pos", "f4x3"),
                         ("digest", "uint64"), ("client", "str"), ("pose_seq", "int"), ("pose_t", "float"),
-                        ("server_us", "int"))
+                        ("server_us", "int"), ("face_uv", "f4x6"), ("face_normal", "f4x9"))
     session: str
     seq: int
     prev: int
@@ -221,6 +228,8 @@ class Delta(Message):
     pose_seq: int
     pose_t: float
     server_us: int = 0
+    face_uv: np.ndarray = field(default_factory=_none(6))  # per written face, when the tissue has UVs
+    face_normal: np.ndarray = field(default_factory=_none(9))  # per written face, when it has normals
 
 
 @_register
@@ -308,6 +317,10 @@ def _validate(msg: Message) -> None:
         n = len(msg.face_ids)
         if len(msg.face_vert) != n:
             raise ProtocolError(f"{msg.KIND}.face_vert has {len(msg.face_vert)} rows for {n} face ids")
+        for name in ("face_uv", "face_normal"):
+            rows = len(getattr(msg, name))
+            if rows not in (0, n):
+                raise ProtocolError(f"{msg.KIND}.{name} has {rows} rows for {n} face ids (0 or one per face)")
     if isinstance(msg, Delta):
         if len(msg.vertex_ids) != len(msg.vertex_pos):
             raise ProtocolError("delta.vertex_pos rows do not match delta.vertex_ids")

@@ -25,12 +25,22 @@ class Mirror:
         self.face_alive = np.zeros(len(self.face_vert), bool)
         self.face_vert[snapshot.face_ids] = snapshot.face_vert
         self.face_alive[snapshot.face_ids] = True
+        # per-corner attributes, when the tissue has them (not covered by the digest)
+        self.face_uv = self._attr(snapshot.face_uv, 6, snapshot.face_ids)
+        self.face_normal = self._attr(snapshot.face_normal, 9, snapshot.face_ids)
         self.seq = snapshot.seq
         self.version = snapshot.version
         self.transform = snapshot.transform
         self.digest = dg.full_digest(self.positions[:n], snapshot.face_ids, snapshot.face_vert)
         if self.digest != snapshot.digest:
             raise ProtocolError("snapshot digest does not match its content", "digest_mismatch")
+
+    def _attr(self, rows, cols, ids):
+        if not len(rows):
+            return None
+        arr = np.zeros((len(self.face_vert), cols), np.float32)
+        arr[ids] = rows
+        return arr
 
     def _grow(self, nv: int, nf: int) -> None:
         if nv > len(self.positions):
@@ -44,6 +54,12 @@ class Mirror:
             fa = np.zeros(cap, bool)
             fa[: len(self.face_alive)] = self.face_alive
             self.face_vert, self.face_alive = fv, fa
+            for name in ("face_uv", "face_normal"):
+                old = getattr(self, name)
+                if old is not None:
+                    g = np.zeros((cap, old.shape[1]), np.float32)
+                    g[: len(old)] = old
+                    setattr(self, name, g)
 
     def apply(self, delta: Delta) -> bool:
         """Apply a delta that follows this mirror's ``seq``; return whether the digest then matches.
@@ -91,6 +107,10 @@ class Mirror:
         self.vertex_count = nv
         self.face_vert[fid] = delta.face_vert
         self.face_alive[fid] = True
+        if self.face_uv is not None and len(delta.face_uv):
+            self.face_uv[fid] = delta.face_uv
+        if self.face_normal is not None and len(delta.face_normal):
+            self.face_normal[fid] = delta.face_normal
         self.digest = dg.add(self.digest, change)
         self.seq = delta.seq
         self.version = delta.version

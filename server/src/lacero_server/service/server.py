@@ -193,9 +193,12 @@ class Server:
             loaded = load_mesh(path)
         except MeshError as exc:
             raise ValueError(str(exc)) from None
-        pos, fv = loaded.mesh.vertex_pos[: loaded.mesh.vertex_count].copy(), loaded.mesh.face_vert[
-            loaded.mesh.alive_faces()].copy()
-        return lambda: TissueMesh(pos, fv)
+        m = loaded.mesh
+        faces = m.alive_faces()
+        pos, fv = m.vertex_pos[: m.vertex_count].copy(), m.face_vert[faces].copy()
+        # the corner attributes a client draws with; a scene's node bookkeeping stays with the file
+        corner = {k: v[faces].copy() for k, v in m.corner_attr.items() if k in ("uv", "normal")}
+        return lambda: TissueMesh(pos, fv, corner)
 
     def _control(self, query, session: Session, msg: Control) -> None:
         if msg.op == "leave":

@@ -112,10 +112,20 @@ class Session:
         # the removed faces' terms, while their slots still hold them
         self._leaving = face_total(record.face_removed, self.mesh.face_vert[record.face_removed])
 
+    def corner_rows(self, faces: np.ndarray) -> dict:
+        """Per-face rows of the corner attributes a client draws with (UVs, normals), when the tissue has them."""
+        out = {}
+        for name, key, cols in (("uv", "face_uv", 6), ("normal", "face_normal", 9)):
+            arr = self.mesh.corner_attr.get(name)
+            if arr is not None:
+                out[key] = arr[faces].reshape(len(faces), cols).astype(np.float32)
+        return out
+
     def snapshot(self) -> Snapshot:
         faces = self.mesh.alive_faces()
         return Snapshot(self.id, self.seq, self.mesh.version, self.positions32(), faces.astype(np.uint32),
-                        self.mesh.face_vert[faces].astype(np.uint32), self.digest, tuple(self.transform.ravel()))
+                        self.mesh.face_vert[faces].astype(np.uint32), self.digest, tuple(self.transform.ravel()),
+                        **self.corner_rows(faces))
 
     @property
     def face_count(self) -> int:
@@ -191,6 +201,7 @@ class Session:
                           face_removed=record.face_removed.astype(np.uint32),
                           face_ids=record.face_ids.astype(np.uint32),
                           face_vert=record.face_vert.astype(np.uint32))
+            fields.update(self.corner_rows(record.face_ids))
             entering = dg.add(vertex_total(record.vertex_ids, pos32), face_total(record.face_ids, record.face_vert))
             self.digest = dg.sub(dg.add(self.digest, entering), self._leaving)
         self._emit(fields, pose.client, pose.seq, pose.t)
@@ -229,5 +240,6 @@ class Session:
         self.digest = self._full_digest()
         self._received = None
         fields = dict(vertex_ids=_EMPTY_U4, vertex_pos=_EMPTY_F4x3, face_removed=live,
-                      face_ids=faces.astype(np.uint32), face_vert=mesh.face_vert[faces].astype(np.uint32))
+                      face_ids=faces.astype(np.uint32), face_vert=mesh.face_vert[faces].astype(np.uint32),
+                      **self.corner_rows(faces))
         self._emit(fields, client, 0, 0.0, moved_ids=changed.astype(np.uint32), moved_pos=pos32[changed])
