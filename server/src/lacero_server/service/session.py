@@ -80,6 +80,7 @@ class Session:
         self.transform = np.array(IDENTITY).reshape(4, 4)
         self._inverse = np.eye(4)
         self._qinv = np.array([0.0, 0.0, 0.0, 1.0])
+        self._identity = True
         self.clients: set[str] = set()
         self.blades: dict[str, float] = {}
         self.last_activity = time.monotonic()
@@ -161,6 +162,7 @@ class Session:
         self.transform = m
         self._inverse = np.linalg.inv(m)
         self._qinv = _quat_from_matrix(self._inverse[:3, :3])
+        self._identity = bool(np.array_equal(m, np.eye(4)))
 
     def handle_pose(self, pose: Pose, received: float | None = None) -> Error | None:
         """Tear for one pose and publish its delta (active poses only). Returns an error, or None.
@@ -168,14 +170,16 @@ class Session:
         ``received`` (time.perf_counter() when the pose arrived) lets the delta say how long the server
         took, for latency dashboards."""
         self._received = received
-        p_mesh = self._inverse[:3, :3] @ np.asarray(pose.p) + self._inverse[:3, 3]
+        if self._identity:
+            p_mesh = np.array(pose.p)
+        else:
+            p_mesh = self._inverse[:3, :3] @ np.asarray(pose.p) + self._inverse[:3, 3]
         if np.linalg.norm(p_mesh - self._centre) > self.limits.max_pose_distance * self._size:
             return Error("bad_pose", f"pose {pose.seq} of {pose.client} is more than "
                          f"{self.limits.max_pose_distance:g} tissue sizes from the tissue", f"pose/{pose.seq}")
         if pose.tool != "scalpel":
             return Error("unknown_tool", f"tool {pose.tool!r} is not supported yet", f"pose/{pose.seq}")
-        q = np.asarray(pose.q, np.float64)
-        q_mesh = _quat_mul(self._qinv, q / np.linalg.norm(q))
+        q_mesh = pose.q if self._identity else _quat_mul(self._qinv, np.asarray(pose.q, np.float64))
         tip, end = blade_segment(p_mesh, q_mesh, self.blades.get(pose.client, self.blade_length))
         if not pose.active:
             self.engine.end_stroke(pose.client)
