@@ -19,52 +19,23 @@ import time
 import uuid
 from pathlib import Path
 
-EXIT_BAD_INPUT = 2
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
-
-
-def _positive(name):
-    def parse(text):
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
-        if not (v > 0 and v < float("inf")):
-            raise argparse.ArgumentTypeError(f"{name} must be a finite number > 0, got {text!r}")
-        return v
-    return parse
-
-
-def _nonneg(name):
-    def parse(text):
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
-        if not (v >= 0 and v < float("inf")):
-            raise argparse.ArgumentTypeError(f"{name} must be a finite number >= 0, got {text!r}")
-        return v
-    return parse
+from lacero_protocol.cli_args import EXIT_BAD_INPUT, OneLineParser, finite_number
 
 
 def build_parser() -> argparse.ArgumentParser:
     from lacero_protocol.zconf import DEFAULT_ENDPOINT, add_zenoh_arguments
 
-    p = _Parser(prog="lacero-sim", description="Lacero simulated headset: replays recorded gestures.")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    p = OneLineParser(prog="lacero-sim", description="Lacero simulated headset: replays recorded gestures.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     r = sub.add_parser("replay", help="replay a gesture against a server and check the mirror")
     r.add_argument("gesture", help="gesture file (JSON Lines), or the name of a shipped one: "
                    "straight, curved, zigzag, stop_and_go, long")
     r.add_argument("--session", default="default", help="session id (default 'default')")
     r.add_argument("--client", default=None, help="client id (default: a random one)")
     r.add_argument("--mesh", default=None, help="mesh file the server should load (default: built-in tissue)")
-    r.add_argument("--width", type=_nonneg("--width"), default=0.0, help="tear width in metres (default 0)")
-    r.add_argument("--speed", type=_positive("--speed"), default=1.0, help="replay speed factor (default 1)")
-    r.add_argument("--join-timeout", type=_positive("--join-timeout"), default=30.0,
+    r.add_argument("--width", type=finite_number("--width"), default=0.0, help="tear width in metres (default 0)")
+    r.add_argument("--speed", type=finite_number("--speed", strict=True), default=1.0, help="replay speed factor (default 1)")
+    r.add_argument("--join-timeout", type=finite_number("--join-timeout", strict=True), default=30.0,
                    help="seconds to keep retrying the join (default 30)")
     r.add_argument("--out", type=Path, help="write the mirror as an OBJ file at the end")
     r.add_argument("--json", action="store_true", help="print the report as one JSON object, last line")
@@ -74,7 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="start a server and replay the curved incision against it")
     d.add_argument("--out-dir", type=Path, default=Path("out"), help="where the torn mesh goes (default out/)")
     d.add_argument("--gesture", default="curved", help="shipped gesture or file (default curved)")
-    d.add_argument("--width", type=_nonneg("--width"), default=0.002, help="tear width (default 0.002 m)")
+    d.add_argument("--width", type=finite_number("--width"), default=0.002, help="tear width (default 0.002 m)")
     return p
 
 

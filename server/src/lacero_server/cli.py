@@ -17,42 +17,24 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import sys
 import time
 from pathlib import Path
 
-EXIT_BAD_INPUT = 2
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2, like every other bad input
-        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
-
-
-def _finite_nonneg(name):
-    def parse(text):
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
-        if not math.isfinite(v) or v < 0:
-            raise argparse.ArgumentTypeError(f"{name} must be a finite number >= 0, got {text!r}")
-        return v
-    return parse
+from lacero_protocol.cli_args import EXIT_BAD_INPUT, OneLineParser, finite_number
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="lacero-server", description="Lacero: networked soft-body tearing for VR (server).")
+    p = OneLineParser(prog="lacero-server", description="Lacero: networked soft-body tearing for VR (server).")
     p.add_argument("-v", "--verbose", action="store_true", help="log debug detail")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    sub = p.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
 
     t = sub.add_parser("tear", help="tear a mesh file offline along a recorded gesture")
     t.add_argument("mesh", type=Path, help="mesh file (obj, ply, stl, off, glb)")
     t.add_argument("gesture", type=Path, help="gesture in JSON Lines (see protocol/PROTOCOL.md)")
-    t.add_argument("--width", type=_finite_nonneg("--width"), default=0.0,
+    t.add_argument("--width", type=finite_number("--width"), default=0.0,
                    help="gap width in mesh units (metres); 0 splits along the cut, > 0 removes the gap")
-    t.add_argument("--open", type=_finite_nonneg("--open"), default=0.0, metavar="DIST",
+    t.add_argument("--open", type=finite_number("--open"), default=0.0, metavar="DIST",
                    help="push the lips of a width-0 tear apart by up to DIST each (default 0)")
     t.add_argument("--out", type=Path, required=True, help="torn mesh, written in the format of its suffix")
     t.add_argument("--report", type=Path, help="timing and size report (JSON)")
@@ -64,16 +46,16 @@ def build_parser() -> argparse.ArgumentParser:
                     help="folder whose meshes clients may open (repeatable; default: the working folder)")
     sv.add_argument("--max-sessions", type=int, default=64, help="sessions per server (default 64)")
     sv.add_argument("--max-vertices", type=int, default=500_000, help="vertices per session (default 500000)")
-    sv.add_argument("--idle-timeout", type=_finite_nonneg("--idle-timeout"), default=600.0,
+    sv.add_argument("--idle-timeout", type=finite_number("--idle-timeout"), default=600.0,
                     help="seconds after which an idle session expires (default 600)")
     sv.add_argument("--max-message-bytes", type=int, default=1 << 20,
                     help="size cap of an incoming message (default 1 MiB)")
-    sv.add_argument("--run-for", type=_finite_nonneg("--run-for"), default=0.0,
+    sv.add_argument("--run-for", type=finite_number("--run-for"), default=0.0,
                     help="stop after this many seconds (default 0: until interrupted)")
 
     d = sub.add_parser("demo", help="tear the built-in default tissue and report")
     d.add_argument("--out-dir", type=Path, default=Path("out"), help="where the torn mesh goes (default out/)")
-    d.add_argument("--width", type=_finite_nonneg("--width"), default=0.002,
+    d.add_argument("--width", type=finite_number("--width"), default=0.002,
                    help="gap width of the demo tear in metres (default 0.002)")
     return p
 
