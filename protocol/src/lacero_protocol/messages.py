@@ -38,53 +38,57 @@ def _none(cols: int):
 
 
 def _check(kind: str, name: str, ftype: str, value):
-    where = f"{kind}.{name}"
-    if ftype in _ARRAY:
-        dtype, cols = _ARRAY[ftype]
+    """Validate one field; returns its value (arrays as read-only views of the message bytes)."""
+    spec = _ARRAY.get(ftype)
+    if spec is not None:
+        dtype, cols = spec
         if not isinstance(value, (bytes, bytearray)):
-            raise ProtocolError(f"{where} must be binary ({dtype}{' x' + str(cols) if cols else ''})")
-        item = np.dtype(dtype).itemsize * max(cols, 1)
+            raise ProtocolError(f"{kind}.{name} must be binary ({dtype}{' x' + str(cols) if cols else ''})")
+        item = 4 * max(cols, 1)  # every array dtype has 4-byte items
         if len(value) % item:
-            raise ProtocolError(f"{where} has {len(value)} bytes, not a whole number of {item}-byte rows")
+            raise ProtocolError(f"{kind}.{name} has {len(value)} bytes, not a whole number of {item}-byte rows")
         arr = np.frombuffer(value, dtype=dtype)
-        arr = arr.reshape(-1, cols) if cols else arr
-        if dtype == "<f4" and not np.isfinite(arr).all():
-            raise ProtocolError(f"{where} holds NaN or infinity")
+        if cols:
+            arr = arr.reshape(-1, cols)
+        if dtype == "<f4" and len(arr) and not np.isfinite(arr).all():
+            raise ProtocolError(f"{kind}.{name} holds NaN or infinity")
         return arr
     if ftype == "str":
-        if not isinstance(value, str):
-            raise ProtocolError(f"{where} must be a string")
+        if type(value) is not str:
+            raise ProtocolError(f"{kind}.{name} must be a string")
         return value
-    if ftype == "str?":
-        if value is not None and not isinstance(value, str):
-            raise ProtocolError(f"{where} must be a string or nil")
+    if ftype == "int" or ftype == "uint64":
+        if type(value) is not int or value < 0 or value >= 1 << 64:
+            raise ProtocolError(f"{kind}.{name} must be a non-negative integer")
         return value
-    if ftype in ("int", "uint64"):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 0 or value >= 1 << 64:
-            raise ProtocolError(f"{where} must be a non-negative integer")
-        return value
-    if ftype == "int?":
-        if value is None:
-            return None
-        return _check(kind, name, "int", value)
     if ftype == "float":
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise ProtocolError(f"{where} must be a finite number")
+        if type(value) is float:
+            if value - value != 0.0:  # NaN or infinity
+                raise ProtocolError(f"{kind}.{name} must be a finite number")
+            return value
+        if type(value) is not int:
+            raise ProtocolError(f"{kind}.{name} must be a finite number")
         return float(value)
     if ftype == "bool":
-        if not isinstance(value, bool):
-            raise ProtocolError(f"{where} must be true or false")
+        if type(value) is not bool:
+            raise ProtocolError(f"{kind}.{name} must be true or false")
         return value
+    if ftype == "str?":
+        if value is not None and type(value) is not str:
+            raise ProtocolError(f"{kind}.{name} must be a string or nil")
+        return value
+    if ftype == "int?":
+        return None if value is None else _check(kind, name, "int", value)
     if ftype.endswith("?") and ftype.startswith("vec"):
         return None if value is None else _check(kind, name, ftype[:-1], value)
     if ftype.startswith("vec"):
         n = int(ftype[3:])
         if not isinstance(value, (list, tuple)) or len(value) != n:
-            raise ProtocolError(f"{where} must be an array of {n} numbers")
+            raise ProtocolError(f"{kind}.{name} must be an array of {n} numbers")
         out = []
         for x in value:
             if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
-                raise ProtocolError(f"{where} must hold {n} finite numbers")
+                raise ProtocolError(f"{kind}.{name} must hold {n} finite numbers")
             out.append(float(x))
         return tuple(out)
     raise AssertionError(ftype)
@@ -268,6 +272,18 @@ class Error(Message):
     ref: str = ""
 
 
+_OPTIONAL: dict[type, frozenset] = {}
+
+
+def _optional_fields(cls) -> frozenset:
+    """Fields a message may omit (they have defaults); computed once per class."""
+    opt = _OPTIONAL.get(cls)
+    if opt is None:
+        opt = frozenset(f.name for f in fields(cls) if f.default is not MISSING or f.default_factory is not MISSING)
+        _OPTIONAL[cls] = opt
+    return opt
+
+
 def decode(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES, expect: type[Message] | None = None) -> Message:
     """Decode and validate one message. Raises ProtocolError naming what is wrong."""
     if len(data) > max_bytes:
@@ -288,7 +304,7 @@ def decode(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES, expect: type[Message
     if expect is not None and cls is not expect:
         raise ProtocolError(f"expected a {expect.KIND!r} message, got {kind!r}", "unexpected_kind")
     values = {}
-    defaults = {f.name for f in fields(cls) if f.default is not MISSING or f.default_factory is not MISSING}
+    defaults = _optional_fields(cls)
     for name, ftype in cls.FIELDS:
         if name not in body:
             if name in defaults:
