@@ -82,9 +82,10 @@ class Replayer:
         ok = self.mirror.apply(delta)
         now = time.perf_counter()
         self.stats.deltas += 1
-        if not ok:
-            self.stats.mismatches += 1
         self._answered(delta, now, arrived)
+        if not ok:  # the mirror is wrong: count it, and start again from a snapshot
+            self.stats.mismatches += 1
+            self._resync()
 
     def _answered(self, delta: Delta, now: float, arrived: float) -> None:
         if delta.client == self.client.client_id and delta.pose_seq in self.sent:

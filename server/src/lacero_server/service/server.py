@@ -233,7 +233,11 @@ class Server:
         return session
 
     def _expiry_loop(self) -> None:
-        while not self._stop.wait(min(1.0, self.config.idle_timeout / 4)):
+        """Expire idle sessions; an idle timeout of 0 means sessions never expire."""
+        timeout = self.config.idle_timeout
+        while not self._stop.wait(min(1.0, timeout / 4) if timeout > 0 else 1.0):
+            if timeout <= 0:
+                continue
             now = time.monotonic()
             for sid, s in list(self.sessions.items()):
                 if now - s.last_activity > self.config.idle_timeout:
