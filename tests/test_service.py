@@ -349,6 +349,7 @@ def test_missed_delta_is_detected_and_resynced(tmp_path):
 
 
 def test_digest_mismatch_is_resynced(tmp_path):
+    """PROTOCOL.md, sequence numbers step 2: a digest mismatch means the mirror is wrong: fetch a snapshot."""
     with running_server(tmp_path) as (srv, ep), client_session(ep) as z, lacero_client(z, "bent", "hs") as c:
         bent = CorruptFirstTear()
         c.deltas = bent
@@ -950,9 +951,14 @@ def test_non_unit_quaternion_is_normalised(tmp_path, scale, angle):
 # -- an idle server --------------------------------------------------------------------------------------------------
 
 
-def test_zero_idle_timeout_does_not_spin(tmp_path):
-    with running_server(tmp_path, idle_timeout=0.0):
+def test_zero_idle_timeout_means_never_and_does_not_spin(tmp_path):
+    """``--idle-timeout 0``: sessions never expire, and the expiry thread does not busy-loop."""
+    with running_server(tmp_path, idle_timeout=0.0) as (srv, ep), client_session(ep) as z, \
+            lacero_client(z, "forever", "a") as c:
+        join_new(c)
         cpu = time.process_time()
-        time.sleep(1.0)
+        time.sleep(1.2)
         used = time.process_time() - cpu
-    assert used < 0.1, f"{used:.2f} s of CPU in 1 s of idling"
+        assert "forever" in srv.sessions
+        assert c.snapshot().seq == 0
+    assert used < 0.1, f"{used:.2f} s of CPU in 1.2 s of idling"

@@ -37,6 +37,7 @@ class ReplayStats:
     arrival_ms: list = field(default_factory=list)  # pose sent -> delta received by the zenoh callback
     server_ms: list = field(default_factory=list)  # the server's own time, as the delta reports it
     answered: set = field(default_factory=set)
+    last_resync: float = -1.0  # perf_counter of the last snapshot fetched to recover
 
 
 class Replayer:
@@ -97,11 +98,17 @@ class Replayer:
 
     def _resync(self) -> None:
         self.stats.resyncs += 1
+        self.stats.last_resync = time.perf_counter()
         snap = self.client.snapshot()
         self.mirror = Mirror(snap)
 
+    def covered(self) -> set:
+        """Poses without their own delta whose effect a recovery snapshot brought in (sent before it)."""
+        t = self.stats.last_resync
+        return {s for s, sent in self.sent.items() if s not in self.stats.answered and sent < t}
+
     def all_answered(self) -> bool:
-        return len(self.stats.answered) >= len(self.sent)
+        return len(self.stats.answered) + len(self.covered()) >= len(self.sent)
 
 
 def replay(client: LaceroClient, gesture: Gesture, mirror: Mirror, speed: float = 1.0,
@@ -124,7 +131,8 @@ def replay(client: LaceroClient, gesture: Gesture, mirror: Mirror, speed: float 
         r.drain(block_until=min(deadline, time.perf_counter() + 0.05))
     r.drain()
     st = r.stats
-    unanswered = len(r.sent) - len(st.answered)
+    recovered = len(r.covered())
+    unanswered = len(r.sent) - len(st.answered) - recovered
     lat = st.latency_ms
     report = {
         "session": client.session_id,
@@ -144,6 +152,7 @@ def replay(client: LaceroClient, gesture: Gesture, mirror: Mirror, speed: float 
         "missing": st.gaps + unanswered,
         "gaps": st.gaps,
         "unanswered": unanswered,
+        "recovered": recovered,
         "resyncs": st.resyncs,
         "duplicates": st.duplicates,
         "seq": r.mirror.seq,
@@ -157,5 +166,7 @@ def replay(client: LaceroClient, gesture: Gesture, mirror: Mirror, speed: float 
 
 
 def failed(report: dict) -> bool:
-    """Whether the run must exit non-zero: a digest mismatch, an unrecovered gap or an unanswered pose."""
+    """Whether the run must exit non-zero: a digest mismatch (even one a snapshot then repaired), a pose left
+    unanswered (neither answered by its delta nor covered by a recovery snapshot, so an unrecovered gap counts
+    here), or a mirror that does not check out at the end. A gap that a snapshot repaired is not a failure."""
     return report["mismatches"] > 0 or report["unanswered"] > 0 or not report["digest_full_check"]

@@ -74,23 +74,24 @@ class Server:
             code = getattr(exc, "code", "bad_request")
             self._reply(query, Error(code, str(exc), key))
             return
-        if channel == "join" and isinstance(msg, Join):
+        expected = {"join": Join, "snapshot": SnapshotRequest, "control": Control}.get(channel)
+        if expected is None or not isinstance(msg, expected):
+            self._reply(query, Error("unexpected_kind", f"a {msg.KIND!r} message does not belong on {channel!r}",
+                                     key))
+            return
+        if channel == "join":
             self._admin.put((self._join, query, sid, msg))
             return
         session = self.sessions.get(sid)
         if session is None:
             self._reply(query, Error("unknown_session", f"no session {sid!r} on this server", key))
             return
-        if channel == "snapshot" and isinstance(msg, SnapshotRequest):
+        if channel == "snapshot":
             session.submit(lambda: self._reply(query, session.snapshot()))
-        elif channel == "control" and isinstance(msg, Control):
-            if msg.op == "close":
-                self._admin.put((self._close, query, sid, msg))
-            else:
-                session.submit(lambda: self._control(query, session, msg))
+        elif msg.op == "close":
+            self._admin.put((self._close, query, sid, msg))
         else:
-            self._reply(query, Error("unexpected_kind", f"a {msg.KIND!r} message does not belong on {channel!r}",
-                                     key))
+            session.submit(lambda: self._control(query, session, msg))
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
         received = time.perf_counter()
@@ -245,9 +246,14 @@ class Server:
                     self._remove(sid)
 
     def close(self) -> None:
-        self._stop.set()
-        self._admin.put(None)
+        """Stop taking messages, then stop every worker and wait for it, before the zenoh session closes."""
         self._queryable.undeclare()
         self._subscriber.undeclare()
-        for sid in list(self.sessions):
-            self._remove(sid)
+        self._stop.set()
+        self._admin.put(None)
+        removed = [self._remove(sid) for sid in list(self.sessions)]
+        for t in self._threads:
+            t.join(5.0)
+        for session in removed:
+            if session is not None:
+                session.join_worker(5.0)

@@ -97,7 +97,7 @@ class Session:
         self.engine = TearEngine(self.mesh, width=self.width, before_apply=self._before_apply)
         lo = self.mesh.vertex_pos[: self.mesh.vertex_count].min(axis=0)
         hi = self.mesh.vertex_pos[: self.mesh.vertex_count].max(axis=0)
-        self._centre, self._size = (lo + hi) / 2, float((hi - lo).max())
+        self._centre, self._half, self._size = (lo + hi) / 2, (hi - lo) / 2, float((hi - lo).max())
         self.digest = self._full_digest()
         self._leaving = 0
 
@@ -174,7 +174,8 @@ class Session:
             p_mesh = np.array(pose.p)
         else:
             p_mesh = self._inverse[:3, :3] @ np.asarray(pose.p) + self._inverse[:3, 3]
-        if np.linalg.norm(p_mesh - self._centre) > self.limits.max_pose_distance * self._size:
+        outside = np.maximum(np.abs(p_mesh - self._centre) - self._half, 0.0)  # distance to the bounding box
+        if np.linalg.norm(outside) > self.limits.max_pose_distance * self._size:
             return Error("bad_pose", f"pose {pose.seq} of {pose.client} is more than "
                          f"{self.limits.max_pose_distance:g} tissue sizes from the tissue", f"pose/{pose.seq}")
         if pose.tool != "scalpel":
