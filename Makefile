@@ -1,7 +1,7 @@
 # Lacero developer entry points.
 #
 #   make setup   create/update .venv/ (all three packages + dev tools, pinned by uv.lock)
-#   make demo    run the server demo
+#   make demo    start a server and replay a gesture against it (lacero-sim demo)
 #   make test    run the test suite
 #   make bench   run the benchmarks (bench/run_all.py)
 #

@@ -143,7 +143,8 @@ def cmd_demo(args) -> int:
         return 1
     args.out_dir.mkdir(parents=True, exist_ok=True)
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    print(f"starting lacero-server on {endpoint} (peer to peer, loopback, no router) ...", flush=True)
+    print(f"starting lacero-server on {endpoint} (peer to peer, loopback, no router); its first start ever "
+          "compiles the tear kernels, about 20 s, later starts take about 1 s ...", flush=True)
     log_path = args.out_dir / "demo_server.log"
     t0 = time.perf_counter()
     with open(log_path, "w") as log_file:
@@ -151,7 +152,7 @@ def cmd_demo(args) -> int:
                                   stdout=log_file, stderr=subprocess.STDOUT)
         try:
             ns = argparse.Namespace(gesture=args.gesture, session="demo", client="headset-1", mesh=None,
-                                    width=args.width, speed=1.0, join_timeout=60.0,
+                                    width=args.width, speed=1.0, join_timeout=180.0,
                                     out=args.out_dir / "demo_torn.obj", json=False, mode="peer",
                                     connect=[endpoint], listen=None, config=None, multicast_scouting=False,
                                     _listen_default=[])
