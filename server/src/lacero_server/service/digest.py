@@ -51,9 +51,13 @@ def face_sum(slots, face_vert):
     return acc
 
 
+# One dtype per argument, so one compiled signature serves every caller (and warm-up compiles it).
+
+
 def vertex_total(slots: np.ndarray, pos32: np.ndarray) -> int:
-    return int(vertex_sum(slots, np.ascontiguousarray(pos32, np.float32).view(np.uint32)))
+    bits = np.ascontiguousarray(pos32, np.float32).view(np.uint32)
+    return int(vertex_sum(np.ascontiguousarray(slots, np.int64), bits))
 
 
 def face_total(slots: np.ndarray, face_vert: np.ndarray) -> int:
-    return int(face_sum(slots, face_vert))
+    return int(face_sum(np.ascontiguousarray(slots, np.int64), np.ascontiguousarray(face_vert, np.int64)))
