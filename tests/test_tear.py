@@ -387,3 +387,32 @@ def test_shared_models_tear_cleanly(name, x_frac, width):
     assert engine.defects == 0
     assert mesh.face_count != len(faces) or width == 0.0
     assert boundary_edge_count(live(mesh)[1]) > boundary_edge_count(faces)
+
+
+def test_opening_pushes_the_lips_apart_with_a_taper_and_only_when_lips_were_kept():
+    pos, faces = slab()
+    path = line((-0.03, 0.001), (0.03, 0.001), 0.002)
+    mesh = TissueMesh(pos, faces)
+    engine = TearEngine(mesh, record_lips=True)
+    for s in vertical_stroke(path, -0.004, 0.02):
+        engine.step(s)
+    slots, dirs, _, u = engine.lips()
+    before = mesh.vertex_pos[slots].copy()
+    engine.open(0.001)
+    moved = mesh.vertex_pos[slots] - before
+    # each lip moves across the cut (along +-y here), by at most 1 mm, most in the middle, ~0 at the ends
+    assert np.allclose(moved[:, [0, 2]], 0.0)
+    assert np.abs(moved[:, 1]).max() == pytest.approx(0.001, rel=0.05)
+    mid = np.abs(u - (u.min() + u.max()) / 2) < 0.005
+    ends = (u - u.min() < 0.002) | (u.max() - u < 0.002)
+    assert np.abs(moved[mid, 1]).min() > 0.0009 and np.abs(moved[ends, 1]).max() < 0.0003
+    # the two lips move in opposite directions, each away from the other: toward its own faces
+    assert set(np.sign(moved[mid, 1]).astype(int)) == {-1, 1}
+    fv = mesh.face_vert[mesh.alive_faces()]
+    cen_y = mesh.vertex_pos[fv].mean(axis=1)[:, 1]
+    for k in np.flatnonzero(mid):
+        side = np.sign(cen_y[(fv == slots[k]).any(axis=1)].mean() - 0.001)
+        assert np.sign(moved[k, 1]) == side
+    server_like = TearEngine(TissueMesh(pos, faces))  # keeps no lips, so long sessions do not grow
+    with pytest.raises(ValueError, match="record_lips"):
+        server_like.open(0.001)

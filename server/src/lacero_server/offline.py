@@ -40,7 +40,7 @@ def tear_gesture(mesh: TissueMesh, gesture: Gesture, width: float, opening: floa
     if gesture.tool.kind != "scalpel" or gesture.tool.blade_length is None:
         raise ValueError(f"offline tearing needs a scalpel gesture, got tool kind {gesture.tool.kind!r}")
     vertices_in, faces_in = mesh.vertex_count, mesh.face_count
-    engine = TearEngine(mesh, width=width)
+    engine = TearEngine(mesh, width=width, record_lips=opening > 0)
     blade_length = gesture.tool.blade_length
     step_ms = []
     prev_active = False

@@ -56,15 +56,18 @@ class TearEngine:
         width: gap width in mesh units; 0 splits the mesh along the cut, > 0 removes the gap.
         tolerances: defaults to :meth:`Tolerances.for_extent` of the mesh.
         before_apply: called with each change record just before it is applied (the mesh still as it was).
+        record_lips: keep the lips of width-0 tears for :meth:`open` (off by default: a long-running session
+            would keep them forever).
     """
 
     def __init__(self, mesh: TissueMesh, width: float = 0.0, tolerances: Tolerances | None = None,
-                 before_apply=None):
+                 before_apply=None, record_lips: bool = False):
         if not (width >= 0.0 and np.isfinite(width)):
             raise ValueError(f"width must be a finite number >= 0, got {width!r}")
         self.mesh = mesh
         self.width = float(width)
         self.before_apply = before_apply
+        self.record_lips = record_lips
         self.tol = tolerances or Tolerances.for_extent(mesh.extent())
         faces = mesh.alive_faces()
         fv = mesh.face_vert[faces]
@@ -182,7 +185,7 @@ class TearEngine:
             self.before_apply(record)
         m.apply(record)
         self.grid.insert(m.vertex_pos, m.face_vert, m.face_alive, fids)
-        if nlip:
+        if nlip and self.record_lips:
             self._record_lips(nlip, vids, prev, pieces, u0, stroke)
         return StepResult(record, defects)
 
@@ -224,6 +227,8 @@ class TearEngine:
             raise ValueError(f"opening distance must be a finite number >= 0, got {distance!r}")
         if distance == 0.0:
             return
+        if not self.record_lips:
+            raise ValueError("this engine was made with record_lips=False: it kept no lips to open")
         slots, dirs, strokes, u = self.lips()
         offsets = np.zeros((len(slots), 3))
         for s in np.unique(strokes):

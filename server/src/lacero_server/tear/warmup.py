@@ -17,7 +17,7 @@ def warm_up() -> float:
     pos, faces = slab(size=(0.04, 0.03, 0.01), cells=(4, 3, 1))
     for width in (0.0, 0.002):
         mesh = TissueMesh(pos, faces, {"uv": np.zeros((len(faces), 3, 2))})
-        engine = TearEngine(mesh, width=width)
+        engine = TearEngine(mesh, width=width, record_lips=True)
         for x in (-0.01, 0.0, 0.01):
             tip = np.array([x, 0.001 * x, -0.003])
             engine.step(BladeSample(tip, tip + np.array([0.0, 0.0, 0.01]), True))
