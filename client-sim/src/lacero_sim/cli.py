@@ -89,6 +89,9 @@ def run_replay(args) -> tuple[int, dict | None]:
     except (GestureError, ValueError) as exc:
         print(f"lacero-sim replay: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT, None
+    if args.config and not Path(args.config).is_file():
+        print(f"lacero-sim replay: -c {args.config}: no such zenoh configuration file", file=sys.stderr)
+        return EXIT_BAD_INPUT, None
     try:
         zsession = _open_zenoh(args)
     except Exception as exc:

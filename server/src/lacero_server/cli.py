@@ -150,6 +150,9 @@ def cmd_serve(args) -> int:
         if not r.is_dir():
             print(f"lacero-server serve: --mesh-root {r}: not a folder", file=sys.stderr)
             return EXIT_BAD_INPUT
+    if args.config and not Path(args.config).is_file():
+        print(f"lacero-server serve: -c {args.config}: no such zenoh configuration file", file=sys.stderr)
+        return EXIT_BAD_INPUT
     try:
         conf = zenoh.Config.from_file(str(args.config)) if args.config else zenoh.Config()
         for key, value in config_entries(args):
