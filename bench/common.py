@@ -101,3 +101,18 @@ def markdown_table(rows) -> str:
 
 def flush() -> None:
     sys.stdout.flush()
+
+
+def finish(name: str, res: dict, rows) -> int:
+    """Print the table and notes, write bench/results/NAME.json, and print the JSON as the last line."""
+    print()
+    print(markdown_table(rows))
+    print()
+    if res.get("notes"):
+        print("notes")
+        for n in res["notes"]:
+            print(f"  - {n}")
+    path = write_results(name, res)
+    print(f"wrote {path} ({res['bench_seconds']} s)")
+    print(json.dumps(res, separators=(",", ":")))
+    return 0

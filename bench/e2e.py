@@ -658,16 +658,7 @@ def run_bench(args) -> int:
     res["all_targets_met"] = all(c["result"] == "PASS" for c in checks.values()) if checks else None
     res["bench_seconds"] = round(time.perf_counter() - t_start, 1)
 
-    print()
-    print(common.markdown_table(rows))
-    print()
-    print("notes")
-    for n in res["notes"]:
-        print(f"  - {n}")
-    path = common.write_results("e2e", res)
-    print(f"wrote {path} ({res['bench_seconds']} s)")
-    print(json.dumps(res, separators=(",", ":")))
-    return 0
+    return common.finish("e2e", res, rows)
 
 
 def _long_blade() -> float:

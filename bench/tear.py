@@ -663,17 +663,7 @@ def main(argv=None) -> int:
     res["all_targets_met"] = all(c["result"] == "PASS" for c in checks.values()) if checks else None
     res["bench_seconds"] = round(time.perf_counter() - t_start, 1)
 
-    print()
-    print(common.markdown_table(rows))
-    print()
-    if res["notes"]:
-        print("notes")
-        for n in res["notes"]:
-            print(f"  - {n}")
-    path = common.write_results("tear", res)
-    print(f"wrote {path} ({res['bench_seconds']} s)")
-    print(json.dumps(res, separators=(",", ":")))
-    return 0
+    return common.finish("tear", res, rows)
 
 
 if __name__ == "__main__":

@@ -294,6 +294,19 @@ def _clip_segment(x1, x2, cons, ncons):
 
 
 @njit(cache=True, nogil=True)
+def _add_cut(cut, ncut_box, a, b, piece):
+    """Record edge (a, b) of ``piece`` as cut; False if the buffer is full."""
+    k = ncut_box[0]
+    if k >= cut.shape[0]:
+        return False
+    cut[k, 0] = a
+    cut[k, 1] = b
+    cut[k, 2] = piece
+    ncut_box[0] = k + 1
+    return True
+
+
+@njit(cache=True, nogil=True)
 def _walk_chord(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
                 p, q, plane, snap_base, snap_rel, snap_cap, cut, piece, ncut_box):
     """Make the straight chord p -> q (lying on the plane) a chain of edges and mark them cut.
@@ -307,14 +320,7 @@ def _walk_chord(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_ch
             return 0
         nlf = cnt[1]
         if _has_edge(lf_v, lf_alive, nlf, cur, q):
-            k = ncut_box[0]
-            if k >= cut.shape[0]:
-                return FULL_CUTS
-            cut[k, 0] = cur
-            cut[k, 1] = q
-            cut[k, 2] = piece
-            ncut_box[0] = k + 1
-            return 0
+            return 0 if _add_cut(cut, ncut_box, cur, q, piece) else FULL_CUTS
         # Find the face around cur whose opposite edge the chord leaves through.
         dq = np.empty(3)
         for k in range(3):
@@ -371,13 +377,8 @@ def _walk_chord(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_ch
                 return FULL_FACES
             if nxt == -2:
                 return FULL_VERTICES
-        k = ncut_box[0]
-        if k >= cut.shape[0]:
+        if not _add_cut(cut, ncut_box, cur, nxt, piece):
             return FULL_CUTS
-        cut[k, 0] = cur
-        cut[k, 1] = nxt
-        cut[k, 2] = piece
-        ncut_box[0] = k + 1
         cur = nxt
     return 1
 
