@@ -11,7 +11,7 @@ from lacero_server.tear import blade, grid, kernels
 from lacero_server.tear.warmup import warm_up
 from lacero_sim import gestures
 
-ENTRY_POINTS = (digest.vertex_sum, digest.face_sum, kernels.plan_step, grid.grid_insert, grid.grid_query,
+ENTRY_POINTS = (digest.term_sum, kernels.plan_step, grid.grid_insert, grid.grid_query,
                 blade.pieces_kernel)
 
 

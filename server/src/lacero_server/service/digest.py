@@ -33,21 +33,12 @@ def _term(key, w0, w1, w2, w3):
 
 
 @njit(cache=True, nogil=True)
-def vertex_sum(slots, pos32_bits):
-    """Sum of vertex terms; pos32_bits: uint32 (n, 3), the float32 bit patterns."""
+def term_sum(key, slots, words):
+    """Sum of chain(key, slot, w0, w1, w2) over rows; slots int64 (n,), words int64 (n, 3)."""
     acc = np.uint64(0)
     for i in range(slots.shape[0]):
-        acc += _term(_VK, np.uint64(slots[i]), np.uint64(pos32_bits[i, 0]), np.uint64(pos32_bits[i, 1]),
-                     np.uint64(pos32_bits[i, 2]))
-    return acc
-
-
-@njit(cache=True, nogil=True)
-def face_sum(slots, face_vert):
-    acc = np.uint64(0)
-    for i in range(slots.shape[0]):
-        acc += _term(_FK, np.uint64(slots[i]), np.uint64(face_vert[i, 0]), np.uint64(face_vert[i, 1]),
-                     np.uint64(face_vert[i, 2]))
+        acc += _term(key, np.uint64(slots[i]), np.uint64(words[i, 0]), np.uint64(words[i, 1]),
+                     np.uint64(words[i, 2]))
     return acc
 
 
@@ -55,9 +46,10 @@ def face_sum(slots, face_vert):
 
 
 def vertex_total(slots: np.ndarray, pos32: np.ndarray) -> int:
-    bits = np.ascontiguousarray(pos32, np.float32).view(np.uint32)
-    return int(vertex_sum(np.ascontiguousarray(slots, np.int64), bits))
+    """Vertex terms: the words are the float32 bit patterns of the positions."""
+    bits = np.ascontiguousarray(pos32, np.float32).view(np.uint32).astype(np.int64)
+    return int(term_sum(_VK, np.ascontiguousarray(slots, np.int64), bits))
 
 
 def face_total(slots: np.ndarray, face_vert: np.ndarray) -> int:
-    return int(face_sum(np.ascontiguousarray(slots, np.int64), np.ascontiguousarray(face_vert, np.int64)))
+    return int(term_sum(_FK, np.ascontiguousarray(slots, np.int64), np.ascontiguousarray(face_vert, np.int64)))

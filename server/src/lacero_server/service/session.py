@@ -180,8 +180,6 @@ class Session:
                          f"{self.limits.max_pose_distance:g} tissue sizes from the tissue", f"pose/{pose.seq}")
         if pose.tool != "scalpel":
             return Error("unknown_tool", f"tool {pose.tool!r} is not supported yet", f"pose/{pose.seq}")
-        q_mesh = pose.q if self._identity else _quat_mul(self._qinv, np.asarray(pose.q, np.float64))
-        tip, end = blade_segment(p_mesh, q_mesh, self.blades.get(pose.client, self.blade_length))
         if not pose.active:
             self.engine.end_stroke(pose.client)
             return None
@@ -191,6 +189,8 @@ class Session:
             err = Error("vertex_cap", f"session {self.id} reached its cap of {self.limits.max_vertices} "
                         "vertices; it tears no more", f"pose/{pose.seq}")
         else:
+            q_mesh = pose.q if self._identity else _quat_mul(self._qinv, np.asarray(pose.q, np.float64))
+            tip, end = blade_segment(p_mesh, q_mesh, self.blades.get(pose.client, self.blade_length))
             record = self.engine.step(BladeSample(tip, end, True), key=pose.client).record
             err = None
         self._publish_delta(record, pose)

@@ -12,11 +12,6 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-_P1 = np.int64(73856093)
-_P2 = np.int64(19349663)
-_P3 = np.int64(83492791)
-
-
 @njit(cache=True, nogil=True)
 def _bucket(i, j, k, nbuckets):
     h = (i * 73856093) ^ (j * 19349663) ^ (k * 83492791)

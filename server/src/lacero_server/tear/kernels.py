@@ -531,7 +531,6 @@ def _apply_piece(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_c
             if ch_kind[c, j] != 2:
                 continue
             x = ch_x[c, j]
-            # an inner point of this chord may coincide with the other end's vertex already inserted
             best_f = -1
             best_min = -1e300
             nlf = cnt[1]
@@ -806,7 +805,7 @@ def _find(parent, i):
 
 @njit(cache=True, nogil=True)
 def _split_fans(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, cut, ncut, planes, lip_v, lip_dir,
-                nlip_box, lv_dup_of):
+                nlip_box):
     """Give every fan of faces around a cut vertex, separated by cut edges, its own vertex."""
     nlv = cnt[0]
     nlf = cnt[1]
@@ -901,7 +900,6 @@ def _split_fans(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, cut, ncut, pla
                 target = _new_vertex(lv_pos, lv_glob, cnt, lv_pos[v])
                 if target < 0:
                     return FULL_VERTICES
-                lv_dup_of[target] = v
                 for j in range(nf):
                     if _find(parent, j) == r:
                         lf_v[fan[j], corner[j]] = target
@@ -986,7 +984,6 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
     lfc = out_fvert.shape[0]
     lv_pos = np.empty((lvc, 3))
     lv_glob = np.empty(lvc, np.int64)
-    lv_dup_of = np.full(lvc, -1, np.int64)
     lf_v = np.empty((lfc, 3), np.int64)
     lf_alive = np.zeros(lfc, np.bool_)
     lf_root = np.empty(lfc, np.int64)
@@ -1037,7 +1034,7 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
     nlip_box = np.zeros(1, np.int64)
     if nboxes == 0:
         r = _split_fans(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, cut, ncut_box[0], planes,
-                        out_lip_v, out_lip_dir, nlip_box, lv_dup_of)
+                        out_lip_v, out_lip_dir, nlip_box)
         if r < 0:
             counts[STATUS] = r
             return
