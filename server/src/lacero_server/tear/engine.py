@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -42,10 +42,24 @@ class _Stroke:
     length: float = 0.0
 
 
+_NO_LIPS = (np.zeros(0, np.int32), np.zeros((0, 3)))
+
+
 @dataclass
 class StepResult:
+    """One step's change record, plus what a particle map needs to follow it.
+
+    ``root_corners`` and ``removed_corners`` are the corners (before the change) of each written face's root
+    and of each removed face; ``plane`` (n, d) is the swept surface's plane; ``lip_slots``/``lip_dirs`` are
+    the vertices of a width-0 cut's lips with the direction away from the other lip."""
+
     record: ChangeRecord
     defects: int
+    root_corners: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int32))
+    removed_corners: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int32))
+    plane: np.ndarray | None = None
+    lip_slots: np.ndarray = field(default_factory=lambda: _NO_LIPS[0])
+    lip_dirs: np.ndarray = field(default_factory=lambda: _NO_LIPS[1])
 
 
 class TearEngine:
@@ -86,6 +100,8 @@ class TearEngine:
         # stroke, arc length along the stroke); later chunks win for a vertex torn again
         self._lips: list[tuple[np.ndarray, np.ndarray, int, np.ndarray]] = []
         self.defects = 0
+        #: extra reach of grid queries: how far vertices may have moved since their faces were entered
+        self.grid_slack = 0.0
 
     def _alloc_out(self, cap: int) -> None:
         self._out_cap = cap
@@ -131,7 +147,8 @@ class TearEngine:
     def _query(self, pieces: StepPieces) -> np.ndarray:
         m = self.mesh
         while True:
-            n = self.grid.query(m.vertex_pos, m.face_vert, m.face_alive, pieces.lo, pieces.hi, self._cand)
+            n = self.grid.query(m.vertex_pos, m.face_vert, m.face_alive, pieces.lo, pieces.hi, self._cand,
+                                self.grid_slack)
             if n >= 0:
                 return self._cand[:n]
             self._cand = np.empty(2 * len(self._cand), np.int32)
@@ -183,19 +200,27 @@ class TearEngine:
         )
         if self.before_apply is not None:
             self.before_apply(record)
+        root_corners = m.face_vert[record.face_root]
+        removed_corners = m.face_vert[removed]
         m.apply(record)
         self.grid.insert(m.vertex_pos, m.face_vert, m.face_alive, fids)
-        if nlip and self.record_lips:
-            self._record_lips(nlip, vids, prev, pieces, u0, stroke)
-        return StepResult(record, defects)
+        lip_slots, lip_dirs = _NO_LIPS
+        if nlip:
+            lv = self._out_lip_v[:nlip]
+            lip_slots = np.where(lv >= 0, lv, vids[np.maximum(-lv - 1, 0)] if nnew else lv).astype(np.int32)
+            lip_dirs = self._out_lip_dir[:nlip].copy()
+            if self.record_lips:
+                self._lips.append((lip_slots, lip_dirs, stroke, (0.5 * (prev.tip + prev.end),
+                                                                 pieces.motion.copy(), u0)))
+        n = pieces.normal
+        plane = np.array([n[0], n[1], n[2], float(n @ prev.tip)])
+        return StepResult(record, defects, root_corners, removed_corners, plane, lip_slots, lip_dirs)
 
-    def _record_lips(self, nlip: int, vids: np.ndarray, prev: BladeSample, pieces: StepPieces, u0: float,
-                     stroke: int):
-        lv = self._out_lip_v[:nlip]
-        slots = np.where(lv >= 0, lv, vids[np.maximum(-lv - 1, 0)] if len(vids) else lv)
-        mid = 0.5 * (prev.tip + prev.end)
-        motion = pieces.motion.copy()
-        self._lips.append((slots, self._out_lip_dir[:nlip].copy(), stroke, (mid, motion, u0)))
+    def rebuild_grid(self) -> None:
+        """Re-enter every face at its current position (after the tissue moved) and reset the slack."""
+        m = self.mesh
+        self.grid.rebuild(m.vertex_pos, m.face_vert, m.face_alive)
+        self.grid_slack = 0.0
 
     def lips(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Every lip vertex of the width-0 tears so far: (slots, direction away from the other lip (n, 3),

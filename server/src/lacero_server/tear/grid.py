@@ -57,17 +57,19 @@ def grid_insert(vertex_pos, face_vert, faces, origin, inv_cell, head, entry_face
 
 @njit(cache=True, nogil=True)
 def grid_query(vertex_pos, face_vert, face_alive, lo, hi, origin, inv_cell, head, entry_face, entry_next,
-               stamp, stamp_value, out):
+               stamp, stamp_value, out, slack):
     """Alive faces whose bounding box meets the box [lo, hi]. Returns how many were written to ``out``
     (-1 if ``out`` is too small). ``stamp`` (one int per face slot) marks faces already seen in this query.
+    ``slack`` widens the cells searched (not the box test): faces whose vertices moved up to that far since
+    they were entered are still found.
     """
     nb = head.shape[0]
-    i0 = np.int64(np.floor((lo[0] - origin[0]) * inv_cell))
-    i1 = np.int64(np.floor((hi[0] - origin[0]) * inv_cell))
-    j0 = np.int64(np.floor((lo[1] - origin[1]) * inv_cell))
-    j1 = np.int64(np.floor((hi[1] - origin[1]) * inv_cell))
-    k0 = np.int64(np.floor((lo[2] - origin[2]) * inv_cell))
-    k1 = np.int64(np.floor((hi[2] - origin[2]) * inv_cell))
+    i0 = np.int64(np.floor((lo[0] - slack - origin[0]) * inv_cell))
+    i1 = np.int64(np.floor((hi[0] + slack - origin[0]) * inv_cell))
+    j0 = np.int64(np.floor((lo[1] - slack - origin[1]) * inv_cell))
+    j1 = np.int64(np.floor((hi[1] + slack - origin[1]) * inv_cell))
+    k0 = np.int64(np.floor((lo[2] - slack - origin[2]) * inv_cell))
+    k1 = np.int64(np.floor((hi[2] + slack - origin[2]) * inv_cell))
     n = 0
     for i in range(i0, i1 + 1):
         for j in range(j0, j1 + 1):
@@ -143,8 +145,9 @@ class FaceGrid:
         else:
             self.nentries = n
 
-    def query(self, vertex_pos, face_vert, face_alive, lo, hi, out) -> int:
-        """Write the alive faces whose bounding box meets [lo, hi] into ``out``; return their count."""
+    def query(self, vertex_pos, face_vert, face_alive, lo, hi, out, slack: float = 0.0) -> int:
+        """Write the alive faces whose bounding box meets [lo, hi] into ``out``; return their count. ``slack``:
+        how far vertices may have moved since their faces were entered."""
         self._stamp_value += 1
         return grid_query(vertex_pos, face_vert, face_alive, lo, hi, self.origin, self.inv_cell, self.head,
-                          self.entry_face, self.entry_next, self.stamp, self._stamp_value, out)
+                          self.entry_face, self.entry_next, self.stamp, self._stamp_value, out, float(slack))

@@ -1,0 +1,313 @@
+"""The soft body of one tissue: its particles, their dynamics, the tools that push and pull them, and the
+particle map kept right through tears.
+
+Vertices follow particles: every drawn vertex is its rest position plus the blend (weights fixed at
+decomposition, renormalised when its membership changes) of its particles' displacements. The body writes
+those positions into the :class:`TissueMesh` it was made for, so the tear engine always cuts the tissue as
+drawn, and a tear's new vertices get rest positions and weights interpolated with the same barycentric
+coordinates the tear used (crossings found on the deformed mesh, applied to the rest mesh).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
+
+from lacero_protocol.change import ChangeRecord
+
+from ..mesh.tissue import TissueMesh
+from . import kernels
+from .particles import decompose, referenced_vertices
+
+#: the default particle range as a fraction of the tissue's largest extent (0.1 on the paper's 0.75 bunny)
+DEFAULT_RANGE_FRACTION = 0.1 / 0.75
+
+
+@dataclass(frozen=True)
+class PhysicsParams:
+    """Per-session soft-body parameters.
+
+    stiffness: 1/s^2, pull of each particle toward its rest position per metre of displacement.
+    damping: 1/s, velocity damping.
+    coupling: 0..1, strength of the distance constraints between particles that share vertices (per step).
+    d: metres, particle range (None: DEFAULT_RANGE_FRACTION of the tissue's largest extent).
+    rate: Hz, physics steps (and frames) per second.
+    """
+
+    stiffness: float = 400.0
+    damping: float = 20.0
+    coupling: float = 0.5
+    d: float | None = None
+    rate: float = 90.0
+    iterations: int = 4
+
+    def checked(self) -> "PhysicsParams":
+        """These parameters, or ValueError naming the first one out of range."""
+        for name, lo, hi in (("stiffness", 0.0, 1e6), ("damping", 0.0, 1e4), ("coupling", 0.0, 1.0),
+                             ("rate", 10.0, 1000.0)):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and lo <= v <= hi):
+                raise ValueError(f"{name} must be a number in [{lo:g}, {hi:g}], got {v!r}")
+        if self.d is not None and not (math.isfinite(self.d) and self.d > 0):
+            raise ValueError(f"d must be a number > 0, got {self.d!r}")
+        return self
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class _Grab:
+    vertex: int
+    offset: np.ndarray  # vertex position minus tool position when the grab began
+
+
+class SoftBody:
+    """Particles, dynamics and tools for one :class:`TissueMesh` (positions written into ``mesh.vertex_pos``).
+
+    Args:
+        mesh: the tissue, as it is now; its current positions become the rest shape.
+        params: physics parameters; ``params.d`` None picks the default range for this tissue.
+    """
+
+    def __init__(self, mesh: TissueMesh, params: PhysicsParams | None = None):
+        params = (params or PhysicsParams()).checked()
+        extent = mesh.extent()
+        if params.d is None:
+            params = replace(params, d=DEFAULT_RANGE_FRACTION * extent)
+        self.params = params
+        self.mesh = mesh
+        self.extent = extent
+        n = mesh.vertex_count
+        self.ref = np.zeros(mesh.vertex_capacity, np.int32)
+        self.ref[:n] = referenced_vertices(mesh.face_vert, mesh.face_alive, n)
+        dec = decompose(mesh.vertex_pos[:n], self.ref[:n] > 0, params.d)
+        self.rest_v = mesh.vertex_pos.copy()
+        cap, cols = mesh.vertex_capacity, dec.vm_part.shape[1]
+        self.vm_part = np.zeros((cap, cols), np.int32)
+        self.vm_n = np.zeros(cap, np.int32)
+        self.vm_raw = np.zeros((cap, cols))
+        self.vm_w = np.zeros((cap, cols))
+        self.vm_part[:n], self.vm_n[:n], self.vm_raw[:n], self.vm_w[:n] = dec.vm_part, dec.vm_n, dec.vm_raw, dec.vm_w
+        np_ = dec.particle_count
+        self.p_high = np_
+        self._alloc_particles(max(64, 4 * np_))
+        self.p_rest[:np_] = dec.centroid
+        self.p_pos[:np_] = dec.centroid
+        self.p_count[:np_] = dec.count
+        self.p_alive[:np_] = True
+        self.pairs = np.zeros((0, 2), np.int64)
+        self.pair_len = np.zeros(0)
+        self._rebuild_pairs()
+        self._lipside = np.zeros(cap, np.int8)
+        self.grabs: dict[object, _Grab] = {}
+        self.drift = 0.0  # largest vertex motion since mark_grid()
+        self._grid_pos = mesh.vertex_pos.copy()
+        self._scratch = np.zeros((len(self.p_rest), 4))
+        self.time = 0.0
+
+    # -- storage -------------------------------------------------------------------------------------------
+
+    def _alloc_particles(self, cap: int) -> None:
+        old = getattr(self, "p_rest", None)
+        arrays = dict(p_rest=(3, np.float64), p_pos=(3, np.float64), p_vel=(3, np.float64),
+                      p_target=(3, np.float64), p_count=(0, np.int64), p_alive=(0, np.bool_), p_kin=(0, np.bool_),
+                      _affected=(0, np.bool_))
+        for name, (cols, dtype) in arrays.items():
+            new = np.zeros((cap, cols) if cols else cap, dtype)
+            if old is not None:
+                prev = getattr(self, name)
+                new[: len(prev)] = prev
+            setattr(self, name, new)
+        self._scratch = np.zeros((cap, 4))
+
+    def _grow_vertices(self, cap: int) -> None:
+        for name in ("rest_v", "vm_part", "vm_n", "vm_raw", "vm_w", "ref", "_lipside", "_grid_pos"):
+            old = getattr(self, name)
+            if len(old) >= cap:
+                continue
+            new = np.zeros((cap,) + old.shape[1:], old.dtype)
+            new[: len(old)] = old
+            setattr(self, name, new)
+
+    def _grow_columns(self) -> None:
+        cols = 2 * self.vm_part.shape[1]
+        for name in ("vm_part", "vm_raw", "vm_w"):
+            old = getattr(self, name)
+            new = np.zeros((len(old), cols), old.dtype)
+            new[:, : old.shape[1]] = old
+            setattr(self, name, new)
+
+    def _rebuild_pairs(self, only: np.ndarray | None = None) -> None:
+        """Coupling pairs: all of them, or (with ``only``, a flag per particle) those of the flagged particles
+        recomputed while the others are kept."""
+        n = self.mesh.vertex_count
+        flags = np.zeros(0, np.bool_) if only is None else only
+        cap = max(256, 4 * len(self.pairs), 8 * self.p_high)
+        while True:
+            out = np.empty((cap, 2), np.int64)
+            k = kernels.coupling_pairs(self.vm_part, self.vm_n, n, flags, out)
+            if k >= 0:
+                break
+            cap *= 2
+        fresh = out[:k]
+        if only is not None and len(self.pairs):
+            keep = ~(only[self.pairs[:, 0]] | only[self.pairs[:, 1]])
+            fresh = np.concatenate([self.pairs[keep], fresh])
+        self.pairs = np.ascontiguousarray(fresh)
+        diff = self.p_rest[self.pairs[:, 0]] - self.p_rest[self.pairs[:, 1]]
+        self.pair_len = np.sqrt((diff * diff).sum(axis=1))
+
+    # -- views ---------------------------------------------------------------------------------------------
+
+    @property
+    def particle_count(self) -> int:
+        return int(self.p_alive[: self.p_high].sum())
+
+    def alive_particles(self) -> np.ndarray:
+        return np.flatnonzero(self.p_alive[: self.p_high])
+
+    def members(self) -> dict[int, np.ndarray]:
+        """Member vertex slots of every live particle (for inspection and tests)."""
+        n = self.mesh.vertex_count
+        vn = self.vm_n[:n]
+        v = np.repeat(np.arange(n), vn)
+        cols = np.concatenate([np.arange(k) for k in vn]) if n else np.zeros(0, np.int64)
+        p = self.vm_part[v, cols]
+        return {int(q): np.sort(v[p == q]) for q in self.alive_particles()}
+
+    def energy(self) -> float:
+        """Kinetic plus spring energy of the particles (unit mass), for checking that motion dies out."""
+        a = self.alive_particles()
+        disp = self.p_pos[a] - self.p_rest[a]
+        return float(0.5 * (self.p_vel[a] ** 2).sum() + 0.5 * self.params.stiffness * (disp ** 2).sum())
+
+    def max_displacement(self) -> float:
+        a = self.alive_particles()
+        return float(np.sqrt(((self.p_pos[a] - self.p_rest[a]) ** 2).sum(axis=1).max())) if len(a) else 0.0
+
+    # -- parameters ----------------------------------------------------------------------------------------
+
+    def set_params(self, **changes) -> PhysicsParams:
+        """Change parameters (stiffness, damping, coupling, rate; d only before the first tear)."""
+        new = replace(self.params, **changes).checked()
+        self.params = new
+        return new
+
+    # -- tools ---------------------------------------------------------------------------------------------
+
+    def nearest_vertex(self, point: np.ndarray) -> tuple[int, float]:
+        """The surface point nearest to ``point`` as a vertex, and its distance (-1, inf: no surface).
+
+        The face whose centroid is nearest picks the side, then its nearest corner is taken, so of the two
+        coincident vertices of a lip the one on the tool's side is held."""
+        m = self.mesh
+        faces = m.alive_faces()
+        if not len(faces):
+            return -1, math.inf
+        corners = m.vertex_pos[m.face_vert[faces]]  # (F, 3, 3)
+        f = int(np.argmin(((corners.mean(axis=1) - point) ** 2).sum(axis=1)))
+        d2 = ((corners[f] - point) ** 2).sum(axis=1)
+        c = int(np.argmin(d2))
+        return int(m.face_vert[faces[f], c]), float(math.sqrt(d2[c]))
+
+    def grab(self, key, tool: np.ndarray, reach: float) -> int:
+        """Pinch the surface point nearest to ``tool`` for ``key``, if it is within ``reach``; returns the
+        vertex held (-1: nothing within reach)."""
+        v, dist = self.nearest_vertex(tool)
+        if v < 0 or dist > reach:
+            return -1
+        self.grabs[key] = _Grab(v, self.mesh.vertex_pos[v] - tool)
+        return v
+
+    def release(self, key) -> None:
+        self.grabs.pop(key, None)
+
+    def _hold(self, tools: dict) -> None:
+        """Make the particles of every held vertex kinematic, moving it to its tool (plus the grab offset)."""
+        self.p_kin[: self.p_high] = False
+        for key, g in self.grabs.items():
+            tool = tools.get(key)
+            if tool is None or self.vm_n[g.vertex] == 0:
+                continue
+            delta = tool + g.offset - self.mesh.vertex_pos[g.vertex]
+            parts = self.vm_part[g.vertex, : self.vm_n[g.vertex]]
+            self.p_target[parts] = self.p_pos[parts] + delta
+            self.p_kin[parts] = True
+
+    # -- time ----------------------------------------------------------------------------------------------
+
+    def step(self, dt: float, tools: dict | None = None, spheres: np.ndarray | None = None) -> float:
+        """Advance by ``dt`` seconds: grabbed vertices go to their tools (``tools``: key -> tool position),
+        ``spheres`` (rows x, y, z, radius, mesh frame) push the surface out. Writes the vertex positions into
+        the mesh; returns the largest particle speed (m/s)."""
+        self._hold(tools or {})
+        if spheres is None:
+            spheres = np.zeros((0, 4))
+        p = self.params
+        n = self.mesh.vertex_count
+        hi = self.p_high
+        vmax = kernels.physics_step(float(dt), p.stiffness, p.damping, p.coupling, p.iterations,
+                                    self.p_rest[:hi], self.p_pos[:hi], self.p_vel[:hi], self.p_alive[:hi],
+                                    self.p_kin[:hi], self.p_target[:hi], self.pairs, self.pair_len,
+                                    np.ascontiguousarray(spheres, np.float64), n, self.rest_v, self.vm_part,
+                                    self.vm_n, self.vm_w, self.ref, self.mesh.vertex_pos, self._scratch)
+        self.time += dt
+        self.drift = max(self.drift, kernels.max_motion(n, self.mesh.vertex_pos, self._grid_pos, self.ref))
+        return vmax
+
+    def settle(self, tol: float) -> bool:
+        """If every particle is within ``tol`` of rest and slower than ``tol`` per second, put them exactly at
+        rest (vertices back to their rest positions) and return True."""
+        a = self.alive_particles()
+        if self.grabs or not len(a):
+            return False
+        if self.max_displacement() > tol or np.abs(self.p_vel[a]).max() > tol:
+            return False
+        self.p_pos[a] = self.p_rest[a]
+        self.p_vel[a] = 0.0
+        n = self.mesh.vertex_count
+        kernels.blend(n, self.rest_v, self.vm_part, self.vm_n, self.vm_w, self.ref, self.p_pos, self.p_rest,
+                      self.mesh.vertex_pos)
+        return True
+
+    def mark_grid(self) -> None:
+        """The tear engine's face grid was rebuilt from the current positions: measure drift from here."""
+        n = self.mesh.vertex_count
+        self._grid_pos[:n] = self.mesh.vertex_pos[:n]
+        self.drift = 0.0
+
+    # -- tears ---------------------------------------------------------------------------------------------
+
+    def after_tear(self, record: ChangeRecord, root_corners: np.ndarray, removed_corners: np.ndarray,
+                   plane: np.ndarray, lip_slots: np.ndarray, lip_dirs: np.ndarray, eps: float) -> None:
+        """Update the particle map for one applied tear step.
+
+        New vertices join the particles of the vertices they were made from (the root face's corners, with the
+        record's barycentric weights), rest positions interpolated likewise. Every particle around the torn
+        faces whose members lie on both sides of the cut (the step's swept plane ``plane`` = n, d; a lip vertex
+        by the side of its fan, ``lip_dirs``) splits into one particle per side; members on the plane itself
+        (a slit's closed ends) stay in both. A vertex no live face references leaves its particles, and a
+        particle left with no vertices retires. Coupling pairs of the changed particles are rebuilt."""
+        m = self.mesh
+        old_count = int(record.vertex_ids.min()) if len(record.vertex_ids) else m.vertex_count
+        if m.vertex_capacity > len(self.rest_v):
+            self._grow_vertices(m.vertex_capacity)
+        if len(record.vertex_ids):
+            self.ref[record.vertex_ids] = 0
+            self._grid_pos[record.vertex_ids] = record.vertex_pos
+        if 2 * self.p_high > len(self.p_rest):
+            self._alloc_particles(4 * self.p_high)
+        if int(self.vm_n[: m.vertex_count].max(initial=0)) >= self.vm_part.shape[1] - 1:
+            self._grow_columns()
+        high = kernels.tear_update(
+            old_count, m.vertex_count, record.vertex_ids, record.face_vert, record.face_bary, root_corners,
+            removed_corners, np.asarray(plane, np.float64), lip_slots, lip_dirs, float(eps), self.rest_v,
+            m.vertex_pos, self.ref, self.vm_part, self.vm_n, self.vm_raw, self.vm_w, self.p_rest, self.p_pos,
+            self.p_vel, self.p_count, self.p_alive, self.p_high, self._affected, self._lipside)
+        assert high >= 0, "particle capacity was ensured above"
+        self.p_high = high
+        self._rebuild_pairs(self._affected[: len(self.p_rest)].copy())
+        self._affected[:] = False

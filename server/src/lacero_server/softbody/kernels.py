@@ -1,0 +1,455 @@
+"""Numba kernels of the soft body: coupling pairs, the particle-map update after a tear step, one physics step.
+
+Each has a slow, obvious twin in :mod:`lacero_server.softbody.reference`, and the tests check that they agree.
+Kernels take arrays and scalars only, never raise, and report a full buffer with a negative return value.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+# ----------------------------------------------------------------------------------------------------------
+# Coupling: one distance constraint per pair of particles that share a vertex.
+
+
+@njit(cache=True, nogil=True)
+def coupling_pairs(vm_part, vm_n, nvert, only, out):
+    """Unique pairs (a < b) of particles that share a vertex among slots [0, nvert). With ``only`` non-empty
+    (a bool per particle), only pairs with at least one flagged particle. Returns the pair count written to
+    ``out`` (n, 2), or -1 when ``out`` is too small."""
+    cap = out.shape[0]
+    size = 64
+    while size < 4 * cap:
+        size *= 2
+    table = np.full(size, -1, np.int64)
+    mask = size - 1
+    n = 0
+    use_only = only.shape[0] > 0
+    for v in range(nvert):
+        k = vm_n[v]
+        for i in range(k):
+            for j in range(i + 1, k):
+                a = np.int64(vm_part[v, i])
+                b = np.int64(vm_part[v, j])
+                if a == b:
+                    continue
+                if a > b:
+                    a, b = b, a
+                if use_only and not (only[a] or only[b]):
+                    continue
+                key = (a << 32) | b
+                h = (key * 0x9E3779B97F4A7C15) & mask
+                while table[h] != -1 and table[h] != key:
+                    h = (h + 1) & mask
+                if table[h] == key:
+                    continue
+                if n >= cap:
+                    return -1
+                table[h] = key
+                out[n, 0] = a
+                out[n, 1] = b
+                n += 1
+    return n
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The particle map after a tear step.
+
+
+@njit(cache=True, nogil=True)
+def _side(v, pos_v, plane, lipside, eps):
+    if lipside[v] != 0:
+        return lipside[v]
+    s = plane[0] * pos_v[v, 0] + plane[1] * pos_v[v, 1] + plane[2] * pos_v[v, 2] - plane[3]
+    if s > eps:
+        return 1
+    if s < -eps:
+        return -1
+    return 0
+
+
+@njit(cache=True, nogil=True)
+def _set_weights(vm_raw, vm_w, vm_n, v):
+    total = 0.0
+    for k in range(vm_n[v]):
+        total += vm_raw[v, k]
+    for k in range(vm_n[v]):
+        vm_w[v, k] = vm_raw[v, k] / total if total > 0 else 1.0 / vm_n[v]
+
+
+@njit(cache=True, nogil=True)
+def _new_particle(p, q, p_alive, p_vel, affected, disp):
+    """Slot q becomes a new particle split from p: same velocity and displacement."""
+    p_alive[q] = True
+    affected[q] = True
+    for a in range(3):
+        p_vel[q, a] = p_vel[p, a]
+        disp[q, a] = disp[p, a]
+    return q
+
+
+@njit(cache=True, nogil=True)
+def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, removed_corners, plane, lip_slots,
+                lip_dirs, eps, rest_v, pos_v, ref, vm_part, vm_n, vm_raw, vm_w, p_rest, p_pos, p_vel, p_count,
+                p_alive, p_high, affected, lipside):
+    """Update the particle map for one applied tear step (see SoftBody.after_tear for the rules).
+
+    ``affected`` (bool per particle slot) is all False on entry; on return it flags every particle whose
+    membership changed, including the new ones (the caller rebuilds their coupling, then clears it).
+    ``lipside`` (int8 per vertex slot) is all 0 on entry and on return. Returns the new particle high-water
+    mark, or -1 if the particle arrays have too few slots (nothing changed then)."""
+    ncol = vm_part.shape[1]
+    # capacity first, so a failure changes nothing: a split takes at most one new slot per particle
+    if 2 * p_high > p_rest.shape[0]:
+        return -1
+    # 1. live references of every vertex slot
+    for i in range(removed_corners.shape[0]):
+        for c in range(3):
+            ref[removed_corners[i, c]] -= 1
+    for i in range(face_vert.shape[0]):
+        for c in range(3):
+            ref[face_vert[i, c]] += 1
+    # 2. new vertices join the particles of the vertices they were made from, with interpolated weights
+    done = np.zeros(new_ids.shape[0], np.bool_)
+    cand_p = np.empty(3 * ncol, np.int64)
+    cand_w = np.empty(3 * ncol)
+    for i in range(face_vert.shape[0]):
+        for c in range(3):
+            v = face_vert[i, c]
+            if v < old_count or done[v - old_count]:
+                continue
+            done[v - old_count] = True
+            nc = 0
+            for a in range(3):
+                rest_v[v, a] = 0.0
+            for j in range(3):
+                b = face_bary[i, c, j]
+                u = root_corners[i, j]
+                for a in range(3):
+                    rest_v[v, a] += b * rest_v[u, a]
+                if b <= 1e-12:
+                    continue
+                for k in range(vm_n[u]):
+                    p = vm_part[u, k]
+                    found = -1
+                    for q in range(nc):
+                        if cand_p[q] == p:
+                            found = q
+                            break
+                    if found < 0:
+                        cand_p[nc] = p
+                        cand_w[nc] = 0.0
+                        found = nc
+                        nc += 1
+                    cand_w[found] += b * vm_w[u, k]
+            # keep the ncol largest (in practice all of them)
+            m = 0
+            while m < ncol and nc > 0:
+                best = 0
+                for q in range(1, nc):
+                    if cand_w[q] > cand_w[best]:
+                        best = q
+                vm_part[v, m] = cand_p[best]
+                vm_raw[v, m] = cand_w[best]
+                affected[cand_p[best]] = True
+                p_count[cand_p[best]] += 1
+                m += 1
+                nc -= 1
+                cand_p[best] = cand_p[nc]
+                cand_w[best] = cand_w[nc]
+            vm_n[v] = m
+            _set_weights(vm_raw, vm_w, vm_n, v)
+    # 3. the particles around the torn faces; vertices no live face references any more leave their particles
+    for i in range(removed_corners.shape[0]):
+        for c in range(3):
+            u = removed_corners[i, c]
+            for k in range(vm_n[u]):
+                affected[vm_part[u, k]] = True
+            if ref[u] == 0 and vm_n[u] > 0:
+                for k in range(vm_n[u]):
+                    p_count[vm_part[u, k]] -= 1
+                vm_n[u] = 0
+    for i in range(root_corners.shape[0]):
+        for c in range(3):
+            u = root_corners[i, c]
+            for k in range(vm_n[u]):
+                affected[vm_part[u, k]] = True
+    # 4. which side of the cut each member of an affected particle is on; particles with members on both
+    for i in range(lip_slots.shape[0]):
+        s = lip_dirs[i, 0] * plane[0] + lip_dirs[i, 1] * plane[1] + lip_dirs[i, 2] * plane[2]
+        lipside[lip_slots[i]] = 1 if s >= 0 else -1
+    nparticles = p_high
+    nplus = np.zeros(nparticles, np.int64)
+    nminus = np.zeros(nparticles, np.int64)
+    for v in range(nvert):
+        sv = 2
+        for k in range(vm_n[v]):
+            p = vm_part[v, k]
+            if not affected[p]:
+                continue
+            if sv == 2:
+                sv = _side(v, pos_v, plane, lipside, eps)
+            if sv > 0:
+                nplus[p] += 1
+            elif sv < 0:
+                nminus[p] += 1
+    # 5. a particle with members on both sides keeps its larger side. If the smaller side is a real part of
+    # it (a quarter or more), that side becomes a new particle, so the particle splits in two as in the seed;
+    # members on the cut plane itself (a slit's closed ends, where the sides still join) stay in both. If it
+    # is only a fringe (typically lip vertices that inherited the particles of the slit end they were split
+    # from), those members just leave it, and a member left with no particle at all takes a new one.
+    minority = np.zeros(nparticles, np.int64)
+    real = np.zeros(nparticles, np.bool_)
+    split_to = np.full(nparticles, -1, np.int64)
+    disp = np.zeros((2 * nparticles, 3))
+    high = p_high
+    for p in range(nparticles):
+        if not affected[p]:
+            continue
+        for a in range(3):
+            disp[p, a] = p_pos[p, a] - p_rest[p, a]
+        if nplus[p] == 0 or nminus[p] == 0:
+            continue
+        minority[p] = -1 if nminus[p] <= nplus[p] else 1
+        real[p] = 4 * min(nplus[p], nminus[p]) >= nplus[p] + nminus[p]
+        if real[p]:
+            split_to[p] = _new_particle(p, high, p_alive, p_vel, affected, disp)
+            high += 1
+    # 6. move members over, recount and re-centre every affected particle
+    rest_sum = np.zeros((2 * nparticles, 3))
+    cnt = np.zeros(2 * nparticles, np.int64)
+    drop = np.zeros(ncol, np.bool_)
+    for v in range(nvert):
+        k0 = vm_n[v]
+        sv = 2
+        changed = False
+        ndrop = 0
+        best = -1
+        for k in range(k0):
+            drop[k] = False
+            p = vm_part[v, k]
+            if not affected[p] or p >= nparticles or minority[p] == 0:
+                continue
+            if sv == 2:
+                sv = _side(v, pos_v, plane, lipside, eps)
+            if real[p]:
+                if sv == minority[p]:
+                    vm_part[v, k] = split_to[p]
+                    changed = True
+                elif sv == 0 and vm_n[v] < ncol:
+                    vm_part[v, vm_n[v]] = split_to[p]
+                    vm_raw[v, vm_n[v]] = vm_raw[v, k]
+                    vm_n[v] += 1
+                    changed = True
+            elif sv == minority[p]:
+                drop[k] = True
+                ndrop += 1
+                if best < 0 or vm_raw[v, k] > vm_raw[v, best]:
+                    best = k
+        if ndrop > 0 and ndrop == vm_n[v]:
+            # it would be left with no particle: keep the strongest as a new particle of its own side
+            p = vm_part[v, best]
+            if split_to[p] < 0:
+                split_to[p] = _new_particle(p, high, p_alive, p_vel, affected, disp)
+                high += 1
+            vm_part[v, best] = split_to[p]
+            drop[best] = False
+            ndrop -= 1
+            changed = True
+        if ndrop > 0:
+            j = 0
+            for k in range(vm_n[v]):
+                if k < k0 and drop[k]:
+                    continue
+                vm_part[v, j] = vm_part[v, k]
+                vm_raw[v, j] = vm_raw[v, k]
+                j += 1
+            vm_n[v] = j
+            changed = True
+        if changed:
+            _set_weights(vm_raw, vm_w, vm_n, v)
+        for k in range(vm_n[v]):
+            p = vm_part[v, k]
+            if affected[p]:
+                cnt[p] += 1
+                for a in range(3):
+                    rest_sum[p, a] += rest_v[v, a]
+    for p in range(high):
+        if not affected[p]:
+            continue
+        p_count[p] = cnt[p]
+        if cnt[p] == 0:
+            p_alive[p] = False  # retired: no vertex left
+            continue
+        for a in range(3):
+            p_rest[p, a] = rest_sum[p, a] / cnt[p]
+            p_pos[p, a] = p_rest[p, a] + disp[p, a]
+    for i in range(lip_slots.shape[0]):
+        lipside[lip_slots[i]] = 0
+    return high
+
+
+# ----------------------------------------------------------------------------------------------------------
+# One physics step.
+
+
+@njit(cache=True, nogil=True)
+def physics_step(dt, stiffness, damping, coupling, iterations, p_rest, p_pos, p_vel, p_alive, p_kin, p_target,
+                 pairs, pair_len, spheres, nvert, rest_v, vm_part, vm_n, vm_w, ref, out_pos, scratch):
+    """Advance the particles by ``dt`` and blend the vertices; returns the largest particle speed.
+
+    Per particle: implicit Euler of the spring to its rest position (stiffness k, damping c):
+    v' = (v - dt k (x - r)) / (1 + dt c + dt^2 k), predicted x* = x + dt v' (kinematic particles, those a
+    grabber holds, go to their target). Then ``iterations`` rounds of position-based projection: every
+    coupling pair back toward its rest distance with strength ``coupling``, and vertices out of every sphere
+    (centre x, y, z, radius per row), each vertex's correction shared by its particles by blend weight. The
+    velocity becomes (x* - x) / dt. Every vertex slot referenced by a live face is then rest + the
+    weight-blended displacement of its particles.
+
+    ``scratch`` is float64 (particle capacity, 4)."""
+    npart = p_pos.shape[0]
+    pred = np.empty((npart, 3))
+    denom = 1.0 + dt * damping + dt * dt * stiffness
+    for p in range(npart):
+        if not p_alive[p]:
+            continue
+        if p_kin[p]:
+            for a in range(3):
+                pred[p, a] = p_target[p, a]
+            continue
+        for a in range(3):
+            v = (p_vel[p, a] - dt * stiffness * (p_pos[p, a] - p_rest[p, a])) / denom
+            pred[p, a] = p_pos[p, a] + dt * v
+    # each round's strength so that the whole step's stiffness does not depend on the round count
+    k_round = 1.0 - (1.0 - coupling) ** (1.0 / iterations) if coupling < 1.0 else 1.0
+    # vertices near a sphere, found once per step from where they were drawn last
+    ncand = 0
+    cand = np.empty(0, np.int64)
+    if spheres.shape[0] > 0:
+        mark = np.zeros(nvert, np.bool_)
+        for v in range(nvert):
+            if ref[v] <= 0 or vm_n[v] == 0:
+                continue
+            for s in range(spheres.shape[0]):
+                dx = out_pos[v, 0] - spheres[s, 0]
+                dy = out_pos[v, 1] - spheres[s, 1]
+                dz = out_pos[v, 2] - spheres[s, 2]
+                reach = 2.0 * spheres[s, 3]
+                if dx * dx + dy * dy + dz * dz <= reach * reach:
+                    mark[v] = True
+                    ncand += 1
+                    break
+        cand = np.empty(ncand, np.int64)
+        j = 0
+        for v in range(nvert):
+            if mark[v]:
+                cand[j] = v
+                j += 1
+    x = np.empty(3)
+    for _ in range(iterations):
+        for c in range(pairs.shape[0]):
+            a = pairs[c, 0]
+            b = pairs[c, 1]
+            wa = 0.0 if p_kin[a] else 1.0
+            wb = 0.0 if p_kin[b] else 1.0
+            if wa + wb == 0.0:
+                continue
+            dx = pred[a, 0] - pred[b, 0]
+            dy = pred[a, 1] - pred[b, 1]
+            dz = pred[a, 2] - pred[b, 2]
+            dist = np.sqrt(dx * dx + dy * dy + dz * dz)
+            if dist <= 1e-300:
+                continue
+            corr = k_round * (dist - pair_len[c]) / (dist * (wa + wb))
+            pred[a, 0] -= wa * corr * dx
+            pred[a, 1] -= wa * corr * dy
+            pred[a, 2] -= wa * corr * dz
+            pred[b, 0] += wb * corr * dx
+            pred[b, 1] += wb * corr * dy
+            pred[b, 2] += wb * corr * dz
+        if ncand == 0:
+            continue
+        for p in range(npart):
+            for a in range(4):
+                scratch[p, a] = 0.0
+        for j in range(ncand):
+            v = cand[j]
+            for a in range(3):
+                x[a] = rest_v[v, a]
+            for k in range(vm_n[v]):
+                p = vm_part[v, k]
+                w = vm_w[v, k]
+                for a in range(3):
+                    x[a] += w * (pred[p, a] - p_rest[p, a])
+            for s in range(spheres.shape[0]):
+                dx = x[0] - spheres[s, 0]
+                dy = x[1] - spheres[s, 1]
+                dz = x[2] - spheres[s, 2]
+                dist = np.sqrt(dx * dx + dy * dy + dz * dz)
+                r = spheres[s, 3]
+                if dist >= r or dist <= 1e-300:
+                    continue
+                push = (r - dist) / dist
+                for k in range(vm_n[v]):
+                    p = vm_part[v, k]
+                    w = vm_w[v, k]
+                    scratch[p, 0] += w * push * dx
+                    scratch[p, 1] += w * push * dy
+                    scratch[p, 2] += w * push * dz
+                    scratch[p, 3] += w
+        for p in range(npart):
+            if scratch[p, 3] > 0.0 and not p_kin[p]:
+                for a in range(3):
+                    pred[p, a] += scratch[p, a] / scratch[p, 3]
+    vmax2 = 0.0
+    inv_dt = 1.0 / dt
+    for p in range(npart):
+        if not p_alive[p]:
+            continue
+        s2 = 0.0
+        for a in range(3):
+            v = (pred[p, a] - p_pos[p, a]) * inv_dt
+            p_vel[p, a] = v
+            p_pos[p, a] = pred[p, a]
+            s2 += v * v
+        if s2 > vmax2:
+            vmax2 = s2
+    blend(nvert, rest_v, vm_part, vm_n, vm_w, ref, p_pos, p_rest, out_pos)
+    return np.sqrt(vmax2)
+
+
+@njit(cache=True, nogil=True)
+def blend(nvert, rest_v, vm_part, vm_n, vm_w, ref, p_pos, p_rest, out_pos):
+    """Every drawn vertex at its rest position plus the weight-blended displacement of its particles."""
+    for v in range(nvert):
+        if ref[v] <= 0 or vm_n[v] == 0:
+            continue
+        x0 = rest_v[v, 0]
+        x1 = rest_v[v, 1]
+        x2 = rest_v[v, 2]
+        for k in range(vm_n[v]):
+            p = vm_part[v, k]
+            w = vm_w[v, k]
+            x0 += w * (p_pos[p, 0] - p_rest[p, 0])
+            x1 += w * (p_pos[p, 1] - p_rest[p, 1])
+            x2 += w * (p_pos[p, 2] - p_rest[p, 2])
+        out_pos[v, 0] = x0
+        out_pos[v, 1] = x1
+        out_pos[v, 2] = x2
+
+
+@njit(cache=True, nogil=True)
+def max_motion(nvert, pos, since, ref):
+    """Largest distance a drawn vertex moved from ``since``."""
+    m2 = 0.0
+    for v in range(nvert):
+        if ref[v] <= 0:
+            continue
+        dx = pos[v, 0] - since[v, 0]
+        dy = pos[v, 1] - since[v, 1]
+        dz = pos[v, 2] - since[v, 2]
+        d2 = dx * dx + dy * dy + dz * dz
+        if d2 > m2:
+            m2 = d2
+    return np.sqrt(m2)

@@ -1,0 +1,194 @@
+"""Particle decomposition: the seed paper's greedy range-d clustering, on the welded mesh.
+
+A particle holds every vertex within Euclidean range ``d`` of its seed and sits at their centroid; a vertex
+may belong to several particles. Seeds are chosen greedily in vertex order: the first vertex not yet in any
+particle seeds the next one. Only vertices that a live face references take part.
+
+Membership is stored vertex-major, because that is how it is used (each vertex blends its particles'
+motion) and how it changes (a tear adds vertices and moves memberships between particles):
+
+- ``vm_part`` int32 (vertex_capacity, K): the particles of vertex v in columns ``[0, vm_n[v])``;
+- ``vm_raw`` float64 (vertex_capacity, K): their blend weights as fixed at decomposition, and
+  ``vm_w`` the same renormalised to sum to 1 (renormalised again whenever v's membership changes).
+
+The weight of vertex v in particle p is ``(1 - (r / 2d)^2)^2`` with r the distance from v to p's rest
+centroid: smooth, positive (a member is within 2d of the centroid), largest near the centre.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+#: initial columns of the vertex-major membership table (grown when a vertex needs more)
+INITIAL_COLUMNS = 16
+
+
+@njit(cache=True, nogil=True)
+def _cell_hash(i, j, k, mask):
+    return ((i * 73856093) ^ (j * 19349663) ^ (k * 83492791)) & mask
+
+
+@njit(cache=True, nogil=True)
+def membership_weight(r, d):
+    """Blend weight of a member at distance r from its particle's centroid (see the module docstring)."""
+    x = r / (2.0 * d)
+    t = 1.0 - x * x
+    if t < 1e-6:
+        t = 1e-6
+    return t * t
+
+
+@njit(cache=True, nogil=True)
+def decompose_kernel(pos, use, d, vm_part, vm_n, seeds, centroid, count):
+    """Greedy range-d clustering of the vertices ``pos[use]``.
+
+    Writes memberships into ``vm_part``/``vm_n`` (columns in particle order), seeds, centroids and member
+    counts. Returns the particle count, -1 if ``vm_part`` has too few columns, -2 if ``seeds`` is too short.
+    """
+    n = pos.shape[0]
+    ncol = vm_part.shape[1]
+    # hashed grid: counting sort of the vertices by bucket
+    nb = 1
+    while nb < 2 * n:
+        nb *= 2
+    mask = nb - 1
+    inv = 2.0 / d  # cells of d/2: a ball of radius d meets a 5 x 5 x 5 block of them
+    ci = np.empty((n, 3), np.int64)
+    start = np.zeros(nb + 1, np.int64)
+    for v in range(n):
+        vm_n[v] = 0
+        if not use[v]:
+            continue
+        for a in range(3):
+            ci[v, a] = np.int64(np.floor(pos[v, a] * inv))
+        start[_cell_hash(ci[v, 0], ci[v, 1], ci[v, 2], mask) + 1] += 1
+    for b in range(nb):
+        start[b + 1] += start[b]
+    fill = start[:nb].copy()
+    order = np.empty(start[nb], np.int64)
+    for v in range(n):
+        if use[v]:
+            b = _cell_hash(ci[v, 0], ci[v, 1], ci[v, 2], mask)
+            order[fill[b]] = v
+            fill[b] += 1
+    stamp = np.full(n, -1, np.int64)
+    bstamp = np.full(nb, -1, np.int64)
+    d2 = d * d
+    p = 0
+    for s in range(n):
+        if not use[s] or vm_n[s] > 0:
+            continue
+        if p >= seeds.shape[0]:
+            return -2
+        seeds[p] = s
+        cx = cy = cz = 0.0
+        m = 0
+        for di in range(-2, 3):
+            for dj in range(-2, 3):
+                for dk in range(-2, 3):
+                    b = _cell_hash(ci[s, 0] + di, ci[s, 1] + dj, ci[s, 2] + dk, mask)
+                    if bstamp[b] == p:  # two neighbour cells hashed to one bucket: visit it once
+                        continue
+                    bstamp[b] = p
+                    for e in range(start[b], start[b + 1]):
+                        u = order[e]
+                        if stamp[u] == p:
+                            continue
+                        dx = pos[u, 0] - pos[s, 0]
+                        dy = pos[u, 1] - pos[s, 1]
+                        dz = pos[u, 2] - pos[s, 2]
+                        if dx * dx + dy * dy + dz * dz <= d2:
+                            stamp[u] = p
+                            k = vm_n[u]
+                            if k >= ncol:
+                                return -1
+                            vm_part[u, k] = p
+                            vm_n[u] = k + 1
+                            cx += pos[u, 0]
+                            cy += pos[u, 1]
+                            cz += pos[u, 2]
+                            m += 1
+        centroid[p, 0] = cx / m
+        centroid[p, 1] = cy / m
+        centroid[p, 2] = cz / m
+        count[p] = m
+        p += 1
+    return p
+
+
+@njit(cache=True, nogil=True)
+def weights_kernel(pos, vm_part, vm_n, centroid, d, vm_raw, vm_w):
+    """Blend weights of every membership from the distance to the particle's centroid, renormalised."""
+    for v in range(pos.shape[0]):
+        total = 0.0
+        for k in range(vm_n[v]):
+            p = vm_part[v, k]
+            dx = pos[v, 0] - centroid[p, 0]
+            dy = pos[v, 1] - centroid[p, 1]
+            dz = pos[v, 2] - centroid[p, 2]
+            w = membership_weight(np.sqrt(dx * dx + dy * dy + dz * dz), d)
+            vm_raw[v, k] = w
+            total += w
+        for k in range(vm_n[v]):
+            vm_w[v, k] = vm_raw[v, k] / total
+
+
+def referenced_vertices(face_vert: np.ndarray, face_alive: np.ndarray, vertex_count: int) -> np.ndarray:
+    """How many live face corners reference each vertex slot (int32, vertex_count)."""
+    ref = np.zeros(vertex_count, np.int32)
+    np.add.at(ref, face_vert[face_alive[: len(face_vert)]].ravel(), 1)
+    return ref
+
+
+class Decomposition:
+    """The result of :func:`decompose`: vertex-major memberships plus per-particle seeds, centroids, counts."""
+
+    def __init__(self, d, vm_part, vm_n, vm_raw, vm_w, seeds, centroid, count):
+        self.d = d
+        self.vm_part, self.vm_n, self.vm_raw, self.vm_w = vm_part, vm_n, vm_raw, vm_w
+        self.seeds, self.centroid, self.count = seeds, centroid, count
+
+    @property
+    def particle_count(self) -> int:
+        return len(self.seeds)
+
+    def members(self) -> list[np.ndarray]:
+        """Each particle's member vertex slots, ascending (for inspection and tests)."""
+        n = self.vm_n
+        v = np.repeat(np.arange(len(n)), n)
+        cols = np.concatenate([np.arange(k) for k in n]) if len(n) else np.zeros(0, np.int64)
+        p = self.vm_part[v, cols]
+        order = np.lexsort((v, p))
+        bounds = np.searchsorted(p[order], np.arange(self.particle_count + 1))
+        return [v[order[bounds[i]: bounds[i + 1]]] for i in range(self.particle_count)]
+
+    def to_json(self) -> dict:
+        return {"d": self.d, "particles": [
+            {"seed": int(s), "centroid": [float(c) for c in self.centroid[i]], "members": m.tolist()}
+            for i, (s, m) in enumerate(zip(self.seeds, self.members()))]}
+
+
+def decompose(pos: np.ndarray, use: np.ndarray, d: float, columns: int = INITIAL_COLUMNS) -> Decomposition:
+    """Greedy range-d decomposition of the vertices ``pos[use]`` (see the module docstring)."""
+    if not (np.isfinite(d) and d > 0):
+        raise ValueError(f"particle range d must be a finite number > 0, got {d!r}")
+    pos = np.ascontiguousarray(pos, np.float64)
+    use = np.ascontiguousarray(use, np.bool_)
+    n = len(pos)
+    max_particles = max(16, int(use.sum()))
+    while True:
+        vm_part = np.empty((n, columns), np.int32)
+        vm_n = np.zeros(n, np.int32)
+        seeds = np.empty(max_particles, np.int64)
+        centroid = np.empty((max_particles, 3))
+        count = np.empty(max_particles, np.int64)
+        np_ = decompose_kernel(pos, use, float(d), vm_part, vm_n, seeds, centroid, count)
+        if np_ >= 0:
+            break
+        columns *= 2
+    vm_raw = np.zeros((n, columns))
+    vm_w = np.zeros((n, columns))
+    weights_kernel(pos, vm_part, vm_n, centroid, float(d), vm_raw, vm_w)
+    return Decomposition(float(d), vm_part, vm_n, vm_raw, vm_w, seeds[:np_].copy(), centroid[:np_].copy(),
+                         count[:np_].copy())
