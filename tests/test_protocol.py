@@ -18,8 +18,9 @@ from lacero_protocol.mirror import Mirror
 
 VECTORS = Path(__file__).resolve().parents[1] / "protocol" / "vectors"
 NAMES = sorted(p.stem for p in VECTORS.glob("*.msgpack"))
-_ARRAY_DTYPES = {"f4x3": np.float32, "f4x6": np.float32, "f4x9": np.float32, "u4": np.uint32, "u4x3": np.uint32}
-_COLS = {"f4x3": 3, "f4x6": 6, "f4x9": 9}
+_ARRAY_DTYPES = {"f4x3": np.float32, "f4x6": np.float32, "f4x9": np.float32, "u4": np.uint32, "u4x3": np.uint32,
+                 "u2x3": np.uint16}
+_COLS = {"f4x3": 3, "f4x6": 6, "f4x9": 9, "u4x3": 3, "u2x3": 3}
 
 
 def from_description(desc: dict) -> M.Message:
@@ -30,7 +31,7 @@ def from_description(desc: dict) -> M.Message:
         v = desc[name]
         if ftype in _ARRAY_DTYPES:
             arr = np.array(v["rows"], dtype=_ARRAY_DTYPES[ftype])
-            cols = _COLS.get(ftype, 3 if ftype == "u4x3" else 0)
+            cols = _COLS.get(ftype, 0)
             values[name] = arr.reshape(-1, cols) if cols else arr.reshape(-1)
         elif name == "digest":
             values[name] = v["uint64"]
@@ -90,6 +91,44 @@ def test_digest_vector_and_the_golden_delta_update():
     assert mirror.apply(M.decode((VECTORS / "delta.msgpack").read_bytes()))
     assert mirror.digest == mirror.full_digest()
     assert mirror.apply(M.decode((VECTORS / "delta_empty.msgpack").read_bytes()))
+    frame = M.decode((VECTORS / "frame.msgpack").read_bytes())
+    assert mirror.apply(frame)
+    assert mirror.digest == mirror.full_digest()
+    # the dequantisation rule, written out: float32(origin + q * step) in float64
+    expect = [np.float32(o + float(q) * s) for o, q, s in zip(frame.origin, frame.q[0], frame.step)]
+    assert mirror.positions[3].tolist() == [float(x) for x in expect]
+    assert mirror.positions[4].tolist() == frame.exact_pos[0].tolist()
+
+
+def test_frame_quantisation_is_exact_for_float32_steps():
+    """q * step is exact in float64 when step is a float32 number, so any language gets the same float32."""
+    rng = np.random.default_rng(3)
+    step = np.float32(0.3 / 65535)
+    q = rng.integers(0, 65536, 1000)
+    from fractions import Fraction
+    for qi in q[:50]:
+        assert Fraction(float(qi) * float(step)) == Fraction(int(qi)) * Fraction(float(step))
+    got = M.dequantise(q.reshape(-1, 1).repeat(3, 1).astype(np.uint16), (-0.1, 0.0, 0.1), (float(step),) * 3)
+    assert got.dtype == np.float32 and np.isfinite(got).all()
+
+
+def test_mirror_refuses_a_frame_that_does_not_fit_and_changes_nothing():
+    snap = M.decode((VECTORS / "snapshot.msgpack").read_bytes())
+    frame = M.decode((VECTORS / "frame.msgpack").read_bytes())
+    mirror = Mirror(snap)
+    before = (mirror.digest, mirror.positions.copy())
+    with pytest.raises(M.ProtocolError) as err:  # it follows delta 2, the mirror is at 0
+        mirror.apply(frame)
+    assert err.value.code == "gap"
+    far = M.Frame(**{**frame.__dict__, "prev": 0, "seq": 1, "exact_ids": np.array([99], np.uint32)})
+    with pytest.raises(M.ProtocolError) as err:
+        mirror.apply(far)
+    assert err.value.code == "bad_delta"
+    twice = M.Frame(**{**frame.__dict__, "prev": 0, "seq": 1, "ids": np.array([1], np.uint32),
+                       "exact_ids": np.array([1], np.uint32)})
+    with pytest.raises(M.ProtocolError):
+        mirror.apply(twice)
+    assert mirror.digest == before[0] and np.array_equal(mirror.positions, before[1])
 
 
 def test_digest_reference_in_plain_python():
@@ -160,6 +199,16 @@ def _raw(**body):
     (_raw(v=1, kind="join", client="c", mesh=None, width=-1.0, blade_length=0.02), "bad_message"),
     (_raw(v=1, kind="control", client="c", op="explode"), "bad_message"),
     (_raw(v=1, kind="control", client="c", op="set_transform", transform=None), "bad_message"),
+    (_raw(v=1, kind="control", client="c", op="place_collider", name="ball", centre=[0, 0, 0]), "bad_message"),
+    (_raw(v=1, kind="control", client="c", op="place_collider", name="ball", centre=[0, 0, 0], radius=-1.0),
+     "bad_message"),
+    (_raw(v=1, kind="control", client="c", op="remove_collider"), "bad_message"),
+    (_raw(v=1, kind="control", client="c", op="set_physics", stiffness="stiff"), "bad_message"),
+    (_raw(v=1, kind="pose", client="c", seq=1, t=0.0, tool="probe", p=[0, 0, 0], q=[0, 0, 0, 1], active=True,
+          radius=-0.01), "bad_pose"),
+    (_raw(v=1, kind="frame", session="s", seq=2, prev=1, version=0, t=0.0, origin=[0, 0, 0], step=[1, 1, 1],
+          ids=np.zeros(2, np.uint32).tobytes(), q=np.zeros((1, 3), np.uint16).tobytes(), exact_ids=b"",
+          exact_pos=b"", digest=0), "bad_message"),
 ])
 def test_malformed_messages_raise_one_protocol_error(data, code):
     with pytest.raises(M.ProtocolError) as err:

@@ -15,11 +15,12 @@ from pathlib import Path
 import numpy as np
 
 from lacero_protocol import digest as dg
-from lacero_protocol.messages import (IDENTITY, Ack, Control, Delta, Error, Join, Joined, Pose, Snapshot,
-                                      SnapshotRequest)
+from lacero_protocol.messages import (IDENTITY, Ack, Control, Delta, Error, Frame, Join, Joined, Particles,
+                                      Physics, Pose, Snapshot, SnapshotRequest, dequantise)
 
 HERE = Path(__file__).resolve().parent
-_DTYPES = {"f4x3": "float32", "f4x6": "float32", "f4x9": "float32", "u4": "uint32", "u4x3": "uint32"}
+_DTYPES = {"f4x3": "float32", "f4x6": "float32", "f4x9": "float32", "u4": "uint32", "u4x3": "uint32",
+           "u2x3": "uint16"}
 
 POSITIONS = np.array([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.0, 0.01, 0.0], [0.01, 0.01, -0.0025]], np.float32)
 FACES = np.array([[0, 1, 2], [1, 3, 2]], np.uint32)
@@ -34,8 +35,18 @@ def vectors():
     after_faces = np.array([[1, 4, 2], [4, 3, 2]], np.uint32)
     d_after = dg.full_digest(np.concatenate([POSITIONS, new_pos]), np.array([0, 1, 2], np.uint32),
                              np.concatenate([FACES[:1], after_faces]))
+    # a frame after the delta: vertex 3 pushed 2 mm down (quantised), vertex 4 dragged outside the box (exact)
+    origin = (-0.01, -0.01, -0.0125)
+    step = tuple(float(np.float32(s / 65535)) for s in (0.03, 0.03, 0.0275))
+    q = np.array([[40000, 40000, 15000]], np.uint16)
+    moved = dequantise(q, origin, step)
+    outside = np.array([[0.01, 0.005, 0.05]], np.float32)
+    framed = np.concatenate([POSITIONS, new_pos])
+    framed[3], framed[4] = moved[0], outside[0]
+    f_after = dg.full_digest(framed, np.array([0, 1, 2], np.uint32), np.concatenate([FACES[:1], after_faces]))
     return {
         "join": Join("headset-1", None, 0.002, 0.02),
+        "join_physics": Join("headset-1", None, 0.0, 0.02, d=0.016),
         "join_mesh": Join("headset-2", "models/liver.obj", 0.0, 0.025),
         "joined": Joined("demo", "headset-1", 0, 0, 0.002, 4, 2, IDENTITY),
         "snapshot_request": SnapshotRequest("headset-1"),
@@ -53,7 +64,18 @@ def vectors():
                              np.zeros(0, np.uint32), np.zeros(0, np.uint32), np.zeros((0, 3), np.uint32),
                              np.zeros(0, np.uint32), np.zeros((0, 3), np.float32), d_after, "headset-1", 9,
                              1765584000.272, 95),
+        "pose_grabber": Pose("headset-1", 12, 1765584001.0, "grabber", (0.0, 0.005, 0.001), (0.0, 0.0, 0.0, 1.0),
+                             True, radius=0.005),
+        "pose_probe": Pose("headset-1", 13, 1765584001.011, "probe", (0.005, 0.005, 0.006), (0.0, 0.0, 0.0, 1.0),
+                           True, radius=0.008),
+        "frame": Frame("demo", 3, 2, 1, 0.5, origin, step, np.array([3], np.uint32), q, np.array([4], np.uint32),
+                       outside, f_after),
         "control_reset": Control("headset-1", "reset"),
+        "control_physics": Control("headset-1", "set_physics", stiffness=300.0, damping=15.0, coupling=0.6),
+        "control_collider": Control("headset-1", "place_collider", name="ball", centre=(0.005, 0.005, 0.012),
+                                    radius=0.01),
+        "physics": Physics("demo", 300.0, 15.0, 0.6, 0.016, 90.0, 83, 1, 3),
+        "particles": Particles("demo", 3, POSITIONS[:2] + np.float32(0.001), POSITIONS[:2], np.array([3, 2], np.uint32)),
         "control_transform": Control("headset-1", "set_transform", translated),
         "ack": Ack("demo", "reset", 3, 2),
         "error": Error("unknown_session", "no session 'x' on this server", "lacero/v1/session/x/snapshot"),

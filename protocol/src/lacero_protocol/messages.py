@@ -30,7 +30,8 @@ class ProtocolError(ValueError):
 
 # -- field types ----------------------------------------------------------------------------------------------
 
-_ARRAY = {"f4x3": ("<f4", 3), "f4x6": ("<f4", 6), "f4x9": ("<f4", 9), "u4": ("<u4", 0), "u4x3": ("<u4", 3)}
+_ARRAY = {"f4x3": ("<f4", 3), "f4x6": ("<f4", 6), "f4x9": ("<f4", 9), "u4": ("<u4", 0), "u4x3": ("<u4", 3),
+          "u2x3": ("<u2", 3)}
 
 
 def _none(cols: int):
@@ -44,7 +45,7 @@ def _check(kind: str, name: str, ftype: str, value):
         dtype, cols = spec
         if not isinstance(value, (bytes, bytearray)):
             raise ProtocolError(f"{kind}.{name} must be binary ({dtype}{' x' + str(cols) if cols else ''})")
-        item = 4 * max(cols, 1)  # every array dtype has 4-byte items
+        item = np.dtype(dtype).itemsize * max(cols, 1)
         if len(value) % item:
             raise ProtocolError(f"{kind}.{name} has {len(value)} bytes, not a whole number of {item}-byte rows")
         arr = np.frombuffer(value, dtype=dtype)
@@ -77,8 +78,8 @@ def _check(kind: str, name: str, ftype: str, value):
         if value is not None and type(value) is not str:
             raise ProtocolError(f"{kind}.{name} must be a string or nil")
         return value
-    if ftype == "int?":
-        return None if value is None else _check(kind, name, "int", value)
+    if ftype == "int?" or ftype == "float?":
+        return None if value is None else _check(kind, name, ftype[:-1], value)
     if ftype.endswith("?") and ftype.startswith("vec"):
         return None if value is None else _check(kind, name, ftype[:-1], value)
     if ftype.startswith("vec"):
@@ -101,7 +102,7 @@ def _to_wire(ftype: str, value):
         return arr.tobytes()
     if ftype.startswith("vec") and value is not None:  # numbers as msgpack float 64
         return [float(x) for x in value]
-    if ftype == "float":
+    if ftype in ("float", "float?") and value is not None:
         return float(value)
     return value
 
@@ -132,11 +133,13 @@ class Join(Message):
     """Create or join a session (query payload). ``mesh`` None means the built-in default tissue."""
 
     KIND: ClassVar[str] = "join"
-    FIELDS: ClassVar = (("client", "str"), ("mesh", "str?"), ("width", "float"), ("blade_length", "float"))
+    FIELDS: ClassVar = (("client", "str"), ("mesh", "str?"), ("width", "float"), ("blade_length", "float"),
+                        ("d", "float?"))
     client: str
     mesh: str | None = None
     width: float = 0.0
     blade_length: float = 0.02
+    d: float | None = None  # particle range of a new session (None: the server's default for the tissue)
 
 
 @_register
@@ -193,8 +196,9 @@ class Pose(Message):
     """One tool pose sample, in the session's world frame (metres; q = x, y, z, w)."""
 
     KIND: ClassVar[str] = "pose"
+    TOOLS: ClassVar = ("scalpel", "grabber", "probe")
     FIELDS: ClassVar = (("client", "str"), ("seq", "int"), ("t", "float"), ("tool", "str"), ("p", "vec3"),
-                        ("q", "vec4"), ("active", "bool"))
+                        ("q", "vec4"), ("active", "bool"), ("radius", "float"))
     client: str
     seq: int
     t: float
@@ -202,6 +206,7 @@ class Pose(Message):
     p: tuple
     q: tuple
     active: bool
+    radius: float = 0.0  # probe: sphere radius; grabber: reach (metres; 0: the session's default)
 
 
 @_register
@@ -239,14 +244,97 @@ class Delta(Message):
 @_register
 @dataclass(frozen=True)
 class Control(Message):
-    """A session operation (query payload): ``leave``, ``reset``, ``close`` or ``set_transform``."""
+    """A session operation (query payload); see PROTOCOL.md for each op and the fields it reads."""
 
     KIND: ClassVar[str] = "control"
-    OPS: ClassVar = ("leave", "reset", "close", "set_transform")
-    FIELDS: ClassVar = (("client", "str"), ("op", "str"), ("transform", "vec16?"))
+    OPS: ClassVar = ("leave", "reset", "close", "set_transform", "set_physics", "get_physics", "place_collider",
+                     "remove_collider", "particles")
+    PHYSICS: ClassVar = ("stiffness", "damping", "coupling", "d", "rate")
+    FIELDS: ClassVar = (("client", "str"), ("op", "str"), ("transform", "vec16?"), ("stiffness", "float?"),
+                        ("damping", "float?"), ("coupling", "float?"), ("d", "float?"), ("rate", "float?"),
+                        ("name", "str?"), ("centre", "vec3?"), ("radius", "float?"))
     client: str
     op: str
     transform: tuple | None = None
+    stiffness: float | None = None
+    damping: float | None = None
+    coupling: float | None = None
+    d: float | None = None
+    rate: float | None = None
+    name: str | None = None  # a collider's name
+    centre: tuple | None = None  # a collider's centre, world frame
+    radius: float | None = None  # a collider's radius
+
+
+@_register
+@dataclass(frozen=True)
+class Frame(Message):
+    """Vertex positions the soft body moved, on the session's update stream (after the delta ``prev``).
+
+    Positions are quantised to 16 bits per axis in the session's box: slot ``ids[i]`` is drawn at
+    ``float32(origin + q[i] * step)`` per axis, computed in float64 (``step`` values are float32 numbers,
+    so the product is exact). Vertices outside the box come as float32 in ``exact_ids``/``exact_pos``."""
+
+    KIND: ClassVar[str] = "frame"
+    FIELDS: ClassVar = (("session", "str"), ("seq", "int"), ("prev", "int"), ("version", "int"), ("t", "float"),
+                        ("origin", "vec3"), ("step", "vec3"), ("ids", "u4"), ("q", "u2x3"), ("exact_ids", "u4"),
+                        ("exact_pos", "f4x3"), ("digest", "uint64"))
+    session: str
+    seq: int
+    prev: int
+    version: int
+    t: float
+    origin: tuple
+    step: tuple
+    ids: np.ndarray
+    q: np.ndarray
+    exact_ids: np.ndarray
+    exact_pos: np.ndarray
+    digest: int
+
+    def positions(self) -> np.ndarray:
+        """The float32 positions of ``ids``, dequantised exactly as PROTOCOL.md specifies."""
+        return dequantise(self.q, self.origin, self.step)
+
+
+def dequantise(q: np.ndarray, origin, step) -> np.ndarray:
+    """float32(origin + q * step) per axis, in float64 arithmetic (exact product: step is a float32 number)."""
+    return (np.asarray(origin, np.float64) + q.astype(np.float64) * np.asarray(step, np.float64)).astype(np.float32)
+
+
+@_register
+@dataclass(frozen=True)
+class Physics(Message):
+    """Reply to ``set_physics`` and ``get_physics``: the soft-body parameters in force."""
+
+    KIND: ClassVar[str] = "physics"
+    FIELDS: ClassVar = (("session", "str"), ("stiffness", "float"), ("damping", "float"), ("coupling", "float"),
+                        ("d", "float"), ("rate", "float"), ("particles", "int"), ("colliders", "int"),
+                        ("seq", "int"))
+    session: str
+    stiffness: float
+    damping: float
+    coupling: float
+    d: float
+    rate: float
+    particles: int
+    colliders: int
+    seq: int
+
+
+@_register
+@dataclass(frozen=True)
+class Particles(Message):
+    """Reply to ``particles``: every live particle's position, rest position and member count (mesh frame)."""
+
+    KIND: ClassVar[str] = "particles"
+    FIELDS: ClassVar = (("session", "str"), ("seq", "int"), ("positions", "f4x3"), ("rest", "f4x3"),
+                        ("counts", "u4"))
+    session: str
+    seq: int
+    positions: np.ndarray
+    rest: np.ndarray
+    counts: np.ndarray
 
 
 @_register
@@ -329,6 +417,19 @@ def _validate(msg: Message) -> None:
         raise ProtocolError(f"control.op must be one of {', '.join(Control.OPS)}, got {msg.op!r}")
     if isinstance(msg, Control) and msg.op == "set_transform" and msg.transform is None:
         raise ProtocolError("control.transform is required for set_transform")
+    if isinstance(msg, Control) and msg.op == "place_collider" and (msg.centre is None or msg.radius is None):
+        raise ProtocolError("control.centre and control.radius are required for place_collider")
+    if isinstance(msg, Control) and msg.op in ("place_collider", "remove_collider") and msg.name is None:
+        raise ProtocolError(f"control.name is required for {msg.op}")
+    if isinstance(msg, Control) and msg.radius is not None and not msg.radius > 0:
+        raise ProtocolError("control.radius must be > 0")
+    if isinstance(msg, Pose) and msg.radius < 0:
+        raise ProtocolError("pose.radius must be >= 0", "bad_pose")
+    if isinstance(msg, Frame):
+        if len(msg.q) != len(msg.ids) or len(msg.exact_pos) != len(msg.exact_ids):
+            raise ProtocolError("frame position rows do not match its ids")
+        if msg.seq != msg.prev + 1:
+            raise ProtocolError("frame.seq must be frame.prev + 1")
     if isinstance(msg, (Snapshot, Delta)):
         n = len(msg.face_ids)
         if len(msg.face_vert) != n:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import digest as dg
-from .messages import Delta, ProtocolError, Snapshot
+from .messages import Delta, Frame, ProtocolError, Snapshot
 
 
 class Mirror:
@@ -61,12 +61,14 @@ class Mirror:
                     g[: len(old)] = old
                     setattr(self, name, g)
 
-    def apply(self, delta: Delta) -> bool:
-        """Apply a delta that follows this mirror's ``seq``; return whether the digest then matches.
+    def apply(self, delta: Delta | Frame) -> bool:
+        """Apply a delta or a frame that follows this mirror's ``seq``; return whether the digest then matches.
 
-        Raises ProtocolError (and changes nothing) for a delta that does not follow, or that does not fit
+        Raises ProtocolError (and changes nothing) for an update that does not follow, or that does not fit
         this mirror (a removed face that is not alive, a face on a vertex slot that does not exist, a gap in
         the vertex slots)."""
+        if isinstance(delta, Frame):
+            return self._apply_frame(delta)
         if delta.prev != self.seq:
             raise ProtocolError(f"delta {delta.seq} follows {delta.prev}, the mirror is at {self.seq}", "gap")
         count = self.vertex_count
@@ -115,6 +117,28 @@ class Mirror:
         self.seq = delta.seq
         self.version = delta.version
         return self.digest == delta.digest
+
+    def _apply_frame(self, frame: Frame) -> bool:
+        if frame.prev != self.seq:
+            raise ProtocolError(f"frame {frame.seq} follows {frame.prev}, the mirror is at {self.seq}", "gap")
+        ids = np.concatenate([frame.ids, frame.exact_ids]) if len(frame.exact_ids) else frame.ids
+        if len(ids) and ids.max() >= self.vertex_count:
+            raise ProtocolError("frame moves a vertex slot that does not exist", "bad_delta")
+        if len(np.unique(ids)) != len(ids):
+            raise ProtocolError("frame moves a vertex slot twice", "bad_delta")
+        pos = frame.positions()
+        if len(frame.exact_ids):
+            pos = np.concatenate([pos, frame.exact_pos])
+        old = self.positions[ids]
+        negative = np.zeros(2 * len(ids), bool)
+        negative[: len(ids)] = True
+        change = dg.signed_total(np.concatenate([ids, ids]), np.concatenate([old, pos]), np.zeros(0, np.int64),
+                                 np.zeros((0, 3), np.uint32), negative)
+        self.positions[ids] = pos
+        self.digest = dg.add(self.digest, change)
+        self.seq = frame.seq
+        self.version = frame.version
+        return self.digest == frame.digest
 
     def live_faces(self) -> np.ndarray:
         return self.face_vert[self.face_alive]

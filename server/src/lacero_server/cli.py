@@ -7,6 +7,8 @@ Commands:
         tear a mesh file offline along a recorded gesture (no network).
     demo [--out-dir DIR]
         tear the built-in default tissue along a built-in curved stroke and show what happened.
+    particles MESH --d D [--json] [--out FILE.json]
+        decompose a mesh into soft-body particles (the seed's greedy range-d clustering) and time it.
 
 Bad input gets one line naming the file (and line) and what is wrong, and exit code 2; nothing partial is
 written.
@@ -52,6 +54,16 @@ def build_parser() -> argparse.ArgumentParser:
                     help="size cap of an incoming message (default 1 MiB)")
     sv.add_argument("--run-for", type=finite_number("--run-for"), default=0.0,
                     help="stop after this many seconds (default 0: until interrupted)")
+    sv.add_argument("--physics-rate", type=finite_number("--physics-rate", 10.0), default=90.0,
+                    help="soft-body steps and frames per second of a new session (default 90)")
+
+    pa = sub.add_parser("particles", help="decompose a mesh into soft-body particles and time it")
+    pa.add_argument("mesh", type=Path, help="mesh file (obj, ply, stl, off, glb)")
+    pa.add_argument("--d", type=finite_number("--d", strict=True), required=True,
+                    help="particle range in mesh units (metres)")
+    pa.add_argument("--repeat", type=int, default=7, help="timed decompositions, median reported (>= 5)")
+    pa.add_argument("--out", type=Path, help="write the decomposition (seeds, centroids, members) as JSON")
+    pa.add_argument("--json", action="store_true", help="print the summary as one JSON object, last line")
 
     d = sub.add_parser("demo", help="tear the built-in default tissue and report")
     d.add_argument("--out-dir", type=Path, default=Path("out"), help="where the torn mesh goes (default out/)")
@@ -101,6 +113,51 @@ def cmd_tear(args) -> int:
     print(f"torn {args.mesh}: {report['steps']} steps, p50 {report['p50_ms']:.3f} ms, "
           f"p99 {report['p99_ms']:.3f} ms; {report['faces_in']} -> {report['faces_out']} faces; "
           f"wrote {args.out}")
+    return 0
+
+
+def cmd_particles(args) -> int:
+    import numpy as np
+
+    from .mesh.io import MeshError, load_mesh, write_atomic
+    from .softbody.particles import decompose, referenced_vertices
+
+    try:
+        if args.repeat < 5:
+            raise ValueError(f"--repeat must be at least 5, got {args.repeat}")
+        if args.out is not None:
+            _check_out(args.out, "--out")
+        mesh = load_mesh(args.mesh).mesh
+    except (MeshError, ValueError) as exc:
+        print(f"lacero-server particles: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    n = mesh.vertex_count
+    pos = np.ascontiguousarray(mesh.vertex_pos[:n])
+    use = referenced_vertices(mesh.face_vert, mesh.face_alive, n) > 0
+    t0 = time.perf_counter()
+    dec = decompose(pos, use, args.d)  # warm-up: compiles, or loads the kernels from numba's cache
+    warm_ms = (time.perf_counter() - t0) * 1e3
+    times = []
+    for _ in range(args.repeat):
+        t0 = time.perf_counter()
+        dec = decompose(pos, use, args.d)
+        times.append((time.perf_counter() - t0) * 1e3)
+    counts = dec.count
+    summary = {"mesh": str(args.mesh), "vertices": int(use.sum()), "d": args.d, "particles": dec.particle_count,
+               "ms": round(float(np.median(times)), 4), "ms_min": round(min(times), 4),
+               "warm_up_ms": round(warm_ms, 1), "members_min": int(counts.min()), "members_max": int(counts.max()),
+               "memberships_per_vertex": round(float(dec.vm_n[use].mean()), 3)}
+    if args.out is not None:
+        write_atomic(args.out, json.dumps(dec.to_json()).encode())
+        summary["out"] = str(args.out)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"{summary['vertices']} vertices -> {summary['particles']} particles at d = {args.d:g} "
+              f"({summary['members_min']}-{summary['members_max']} vertices each, "
+              f"{summary['memberships_per_vertex']} particles per vertex on average)")
+        print(f"decomposition: median {summary['ms']:.3f} ms over {args.repeat} runs "
+              f"(first run {warm_ms:.0f} ms, compile or cache load included)")
     return 0
 
 
@@ -173,7 +230,8 @@ def cmd_serve(args) -> int:
     with zsession:
         server = Server(zsession, ServerConfig(mesh_roots=roots, max_sessions=args.max_sessions,
                                                max_vertices=args.max_vertices, idle_timeout=args.idle_timeout,
-                                               max_message_bytes=args.max_message_bytes))
+                                               max_message_bytes=args.max_message_bytes,
+                                               physics_rate=args.physics_rate))
         listen = args.listen if args.listen is not None else args._listen_default
         log.info("ready: serving lacero/v1 sessions (mode %s, listening on %s; kernels loaded in %.0f ms, "
                  "up in %.2f s)", args.mode, ", ".join(listen) or "nothing", cold, time.perf_counter() - t0)
@@ -193,6 +251,8 @@ def main(argv=None) -> int:
         return cmd_demo(args)
     if args.command == "serve":
         return cmd_serve(args)
+    if args.command == "particles":
+        return cmd_particles(args)
     return EXIT_BAD_INPUT
 
 

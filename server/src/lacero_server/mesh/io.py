@@ -53,9 +53,15 @@ def _corner_attributes(tm: trimesh.Trimesh) -> dict:
 
 
 def weld(vertex_pos: np.ndarray, face_vert: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Merge vertices with exactly equal positions. Returns (welded positions, faces into them)."""
-    uniq, inverse = np.unique(np.ascontiguousarray(vertex_pos), axis=0, return_inverse=True)
-    return uniq, inverse.reshape(-1)[face_vert]
+    """Merge vertices with exactly equal positions, keeping the file's vertex order (each welded vertex where
+    its first copy was), so vertex-order rules such as the particles' greedy seeds see the file's order.
+    Returns (welded positions, faces into them)."""
+    uniq, first, inverse = np.unique(np.ascontiguousarray(vertex_pos), axis=0, return_index=True,
+                                     return_inverse=True)
+    order = np.argsort(first, kind="stable")
+    rank = np.empty(len(order), np.int64)
+    rank[order] = np.arange(len(order))
+    return uniq[order], rank[inverse.reshape(-1)][face_vert]
 
 
 def load_mesh(path: str | Path) -> LoadedMesh:

@@ -25,6 +25,7 @@ from lacero_protocol.messages import (Ack, Control, Error, Join, Joined, Pose, P
 
 from ..mesh.default_tissue import slab
 from ..mesh.tissue import TissueMesh
+from ..softbody.body import PhysicsParams
 from .session import Session, SessionLimits
 
 log = logging.getLogger("lacero.server")
@@ -37,6 +38,13 @@ class ServerConfig:
     max_vertices: int = 500_000
     idle_timeout: float = 600.0
     max_message_bytes: int = 1 << 20
+    physics_rate: float = 90.0
+
+
+class _Refused(Exception):
+    def __init__(self, code: str, message: str):
+        super().__init__(message)
+        self.code, self.message = code, message
 
 
 def default_tissue() -> TissueMesh:
@@ -158,6 +166,11 @@ class Server:
                                          "sessions", key))
                 return
             try:
+                physics = PhysicsParams(d=msg.d, rate=self.config.physics_rate).checked()
+            except ValueError as exc:
+                self._reply(query, Error("bad_physics", str(exc), key))
+                return
+            try:
                 make = self._mesh_factory(msg.mesh)
                 mesh = make()
             except ValueError as exc:
@@ -170,7 +183,7 @@ class Server:
             pub = self.z.declare_publisher(keys.delta(sid), congestion_control=zenoh.CongestionControl.BLOCK,
                                            express=True)
             session = Session(sid, lambda first=[mesh]: first.pop() if first else make(), msg.width,
-                              msg.blade_length, pub.put, SessionLimits(self.config.max_vertices))
+                              msg.blade_length, pub.put, SessionLimits(self.config.max_vertices), physics)
             with self._lock:
                 self.sessions[sid] = session
                 self._publishers[sid] = pub
@@ -202,18 +215,42 @@ class Server:
         return lambda: TissueMesh(pos, fv, corner)
 
     def _control(self, query, session: Session, msg: Control) -> None:
-        if msg.op == "leave":
-            session.clients.discard(msg.client)
-            session.engine.end_stroke(msg.client)
-        elif msg.op == "reset":
-            session.reset(msg.client)
-        elif msg.op == "set_transform":
-            try:
-                session.set_transform(msg.transform)
-            except ValueError as exc:
-                self._reply(query, Error("bad_transform", str(exc), str(query.key_expr)))
-                return
-        self._reply(query, Ack(session.id, msg.op, session.seq, session.mesh.version))
+        key = str(query.key_expr)
+        reply = None
+        try:
+            if msg.op == "leave":
+                session.clients.discard(msg.client)
+                session.engine.end_stroke(msg.client)
+            elif msg.op == "reset":
+                session.reset(msg.client)
+            elif msg.op == "set_transform":
+                try:
+                    session.set_transform(msg.transform)
+                except ValueError as exc:
+                    raise _Refused("bad_transform", str(exc)) from None
+            elif msg.op == "set_physics":
+                try:
+                    reply = session.set_physics(msg.client, **{k: getattr(msg, k) for k in Control.PHYSICS})
+                except ValueError as exc:
+                    raise _Refused("bad_physics", str(exc)) from None
+            elif msg.op == "get_physics":
+                reply = session.physics_reply()
+            elif msg.op == "place_collider":
+                try:
+                    session.place_collider(msg.name, msg.centre, msg.radius)
+                except ValueError as exc:
+                    raise _Refused("collider_cap", str(exc)) from None
+            elif msg.op == "remove_collider":
+                try:
+                    session.remove_collider(msg.name)
+                except KeyError as exc:
+                    raise _Refused("unknown_collider", exc.args[0]) from None
+            elif msg.op == "particles":
+                reply = session.particles_reply()
+        except _Refused as exc:
+            self._reply(query, Error(exc.code, exc.message, key))
+            return
+        self._reply(query, reply or Ack(session.id, msg.op, session.seq, session.mesh.version))
 
     def _close(self, query, sid: str, msg: Control) -> None:
         session = self._remove(sid)

@@ -1,10 +1,13 @@
-"""One tissue session: its mesh and tear engine, its published digest, and its own worker thread.
+"""One tissue session: its mesh, tear engine and soft body, its published digest, and its own worker thread.
 
 Zenoh callbacks only put work on the session's queue; the worker tears, turns the change record into the
 delta, updates the digest from the record alone (O(delta), with numba twins of the protocol's digest) and
-publishes the delta at once. Snapshots are served by the same worker, so a snapshot is always current at
-the delta sequence number it names. What a client renders is exactly the mesh's vertex slots (as float32)
-and live faces, so the server's own state is what the digest covers.
+publishes the delta at once. While the soft body moves, the same worker steps it at the session's rate and
+publishes a frame of the vertices that moved; at rest it sleeps and sends nothing. Snapshots are served by
+the same worker, so a snapshot is always current at the sequence number it names.
+
+What a client renders is ``sent32``: every vertex slot as last sent (float32, dequantised for frames) and the
+live faces. The digest covers exactly that, so the server proves its own state to every mirror.
 """
 
 from __future__ import annotations
@@ -14,18 +17,20 @@ import math
 import queue
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
 
 from lacero_protocol import digest as dg
-from lacero_protocol.messages import IDENTITY, Delta, Error, Pose, Snapshot
+from lacero_protocol.messages import IDENTITY, Delta, Error, Frame, Particles, Physics, Pose, Snapshot
 
 from ..mesh.tissue import TissueMesh
+from ..softbody.body import PhysicsParams, SoftBody
 from ..tear.blade import blade_segment
 from ..tear.engine import BladeSample, TearEngine
 from .digest import face_total, vertex_total
+from .frames import FrameEncoder
 
 log = logging.getLogger(__name__)
 
@@ -66,17 +71,28 @@ def check_transform(values) -> np.ndarray:
 class SessionLimits:
     max_vertices: int = 500_000
     max_pose_distance: float = 10.0  # in tissue sizes
+    max_colliders: int = 16
+
+
+#: default grabber reach and probe radius, as fractions of the tissue's largest extent
+GRAB_REACH_FRACTION = 0.05
+PROBE_RADIUS_FRACTION = 0.05
+#: the soft body sleeps after this many steps slower than SLEEP_SPEED_FRACTION extents per second
+SLEEP_STEPS = 10
+SLEEP_SPEED_FRACTION = 1e-3
 
 
 class Session:
     def __init__(self, session_id: str, make_mesh: Callable[[], TissueMesh], width: float, blade_length: float,
-                 publish: Callable[[bytes], None], limits: SessionLimits):
+                 publish: Callable[[bytes], None], limits: SessionLimits, physics: PhysicsParams | None = None):
         self.id = session_id
         self._make_mesh = make_mesh
         self.width = width
         self.blade_length = blade_length
         self._publish = publish
         self.limits = limits
+        self.physics = (physics or PhysicsParams()).checked()
+        self.colliders: dict[str, tuple[np.ndarray, float]] = {}  # name -> (centre, mesh frame; radius)
         self.transform = np.array(IDENTITY).reshape(4, 4)
         self._inverse = np.eye(4)
         self._qinv = np.array([0.0, 0.0, 0.0, 1.0])
@@ -98,6 +114,14 @@ class Session:
         lo = self.mesh.vertex_pos[: self.mesh.vertex_count].min(axis=0)
         hi = self.mesh.vertex_pos[: self.mesh.vertex_count].max(axis=0)
         self._centre, self._half, self._size = (lo + hi) / 2, (hi - lo) / 2, float((hi - lo).max())
+        self.soft = SoftBody(self.mesh, self.physics)
+        self.physics = self.soft.params  # with d resolved for this tissue
+        self.frames = FrameEncoder(lo, hi, self.mesh.vertex_pos[: self.mesh.vertex_count])
+        self.grabbers: dict[str, np.ndarray] = {}  # client -> tool position (mesh frame) while it holds
+        self.probes: dict[str, tuple[np.ndarray, float]] = {}  # client -> (centre, radius) while active
+        self.torn = False
+        self.awake = False
+        self._slow_steps = 0
         self.digest = self._full_digest()
         self._leaving = 0
 
@@ -107,7 +131,8 @@ class Session:
                       face_total(faces, self.mesh.face_vert[faces]))
 
     def positions32(self) -> np.ndarray:
-        return self.mesh.vertex_pos[: self.mesh.vertex_count].astype(np.float32)
+        """Every vertex slot as the clients have it (as last sent)."""
+        return self.frames.sent32[: self.mesh.vertex_count]
 
     def _before_apply(self, record) -> None:
         # the removed faces' terms, while their slots still hold them
@@ -147,13 +172,66 @@ class Session:
 
     def _run(self) -> None:
         while True:
-            fn = self._queue.get()
+            timeout = max(0.0, self._next_tick - time.perf_counter()) if self.awake else None
+            try:
+                fn = self._queue.get(timeout=timeout)
+            except queue.Empty:
+                fn = self._tick
             if fn is None:
                 return
             try:
                 fn()
+                if self.awake and fn is not self._tick and time.perf_counter() >= self._next_tick:
+                    self._tick()  # a busy queue must not starve the physics
             except Exception:  # a bug must not kill the session's worker
                 log.exception("session %s: work item failed", self.id)
+
+    # -- physics (run on the worker) ------------------------------------------------------------------------
+
+    def wake(self) -> None:
+        if not self.awake:
+            self.awake = True
+            self._slow_steps = 0
+            self._next_tick = time.perf_counter()
+
+    def _spheres(self) -> np.ndarray:
+        rows = [(*c, r) for c, r in self.probes.values()] + [(*c, r) for c, r in self.colliders.values()]
+        return np.array(rows, np.float64).reshape(-1, 4)
+
+    def _tick(self) -> None:
+        """One physics step, its frame, and sleep once everything has come to rest."""
+        dt = 1.0 / self.physics.rate
+        now = time.perf_counter()
+        self._next_tick += dt
+        if self._next_tick < now - 2 * dt:  # fell behind (a long tear, a busy machine): do not catch up
+            self._next_tick = now + dt
+        soft = self.soft
+        vmax = soft.step(dt, self.grabbers, self._spheres())
+        self.engine.grid_slack = soft.drift
+        if soft.drift > 0.5 * self.engine.grid.cell:
+            self.engine.rebuild_grid()
+            soft.mark_grid()
+        self._send_frame()
+        if self.grabbers or self.probes or vmax > SLEEP_SPEED_FRACTION * self._size:
+            self._slow_steps = 0
+            return
+        self._slow_steps += 1
+        if self._slow_steps >= SLEEP_STEPS:
+            soft.settle(1e-4 * self._size)
+            self._send_frame(final=True)  # what is left below the frame threshold, so mirrors end exact
+            self.awake = False
+
+    def _send_frame(self, final: bool = False) -> None:
+        m = self.mesh
+        out = self.frames.encode(m.vertex_count, m.vertex_pos, self.soft.ref, final)
+        if out is None:
+            return
+        ids, q, exact_ids, exact_pos, change = out
+        self.digest = dg.add(self.digest, change)
+        frame = Frame(self.id, self.seq + 1, self.seq, m.version, self.soft.time, self.frames.origin,
+                      self.frames.step, ids, q, exact_ids, exact_pos, self.digest)
+        self.seq = frame.seq
+        self._publish(frame.encode())
 
     # -- operations (run on the worker) -----------------------------------------------------------------------
 
@@ -178,8 +256,16 @@ class Session:
         if np.linalg.norm(outside) > self.limits.max_pose_distance * self._size:
             return Error("bad_pose", f"pose {pose.seq} of {pose.client} is more than "
                          f"{self.limits.max_pose_distance:g} tissue sizes from the tissue", f"pose/{pose.seq}")
+        if pose.tool not in Pose.TOOLS:
+            return Error("unknown_tool", f"tool {pose.tool!r} is not one of {', '.join(Pose.TOOLS)}",
+                         f"pose/{pose.seq}")
         if pose.tool != "scalpel":
-            return Error("unknown_tool", f"tool {pose.tool!r} is not supported yet", f"pose/{pose.seq}")
+            self.engine.end_stroke(pose.client)
+            self._tool_pose(pose, p_mesh)
+            return None
+        self.grabbers.pop(pose.client, None)
+        self.probes.pop(pose.client, None)
+        self.soft.release(pose.client)
         if not pose.active:
             self.engine.end_stroke(pose.client)
             return None
@@ -191,10 +277,40 @@ class Session:
         else:
             q_mesh = pose.q if self._identity else _quat_mul(self._qinv, np.asarray(pose.q, np.float64))
             tip, end = blade_segment(p_mesh, q_mesh, self.blades.get(pose.client, self.blade_length))
-            record = self.engine.step(BladeSample(tip, end, True), key=pose.client).record
+            result = self.engine.step(BladeSample(tip, end, True), key=pose.client)
+            record = result.record
+            if not record.is_empty:
+                self.torn = True
+                self.soft.after_tear(record, result.root_corners, result.removed_corners, result.plane,
+                                     result.lip_slots, result.lip_dirs, self.engine.tol.plane)
             err = None
         self._publish_delta(record, pose)
         return err
+
+    def _tool_pose(self, pose: Pose, p_mesh: np.ndarray) -> None:
+        """A grabber holds the surface point nearest its first active pose and drags it; a probe is a sphere
+        that pushes the surface. Both act through the physics, so their effect arrives in frames."""
+        client = pose.client
+        if pose.tool == "grabber":
+            self.probes.pop(client, None)
+            if not pose.active:
+                if self.grabbers.pop(client, None) is not None:
+                    self.soft.release(client)
+                    self.wake()  # let go: the tissue springs back
+                return
+            if client not in self.soft.grabs:
+                reach = pose.radius or GRAB_REACH_FRACTION * self._size
+                if self.soft.grab(client, p_mesh, reach) < 0:
+                    return  # nothing within reach: a grab in the air holds nothing
+            self.grabbers[client] = p_mesh
+        else:
+            if self.grabbers.pop(client, None) is not None:
+                self.soft.release(client)
+            if not pose.active:
+                self.probes.pop(client, None)
+            else:
+                self.probes[client] = (p_mesh, pose.radius or PROBE_RADIUS_FRACTION * self._size)
+        self.wake()
 
     def _publish_delta(self, record, pose: Pose) -> None:
         if record is None or record.is_empty:
@@ -202,6 +318,7 @@ class Session:
                           face_ids=_EMPTY_U4, face_vert=_EMPTY_U4x3)
         else:
             pos32 = record.vertex_pos.astype(np.float32)
+            self.frames.wrote(record.vertex_ids, pos32)
             fields = dict(vertex_ids=record.vertex_ids.astype(np.uint32), vertex_pos=pos32,
                           face_removed=record.face_removed.astype(np.uint32),
                           face_ids=record.face_ids.astype(np.uint32),
@@ -222,14 +339,15 @@ class Session:
         self._publish(delta.encode())
 
     def reset(self, client: str) -> None:
-        """Back to the initial tissue, published as one delta that replaces every face.
+        """Back to the initial tissue (at rest, tools let go, colliders kept), published as one delta that
+        replaces every face.
 
         Vertex slots are never taken back (a client's mirror keeps them), so the fresh mesh keeps the old
         slots beyond its own vertices as unreferenced ones and new vertices go after them."""
         old_mesh = self.mesh
         old_count, old_version = old_mesh.vertex_count, old_mesh.version
         live = old_mesh.alive_faces().astype(np.uint32)
-        old_pos32 = self.positions32()
+        old_pos32 = self.positions32().copy()
         self._build()
         mesh = self.mesh
         n = mesh.vertex_count
@@ -238,6 +356,7 @@ class Session:
                 mesh._grow_vertices(old_count)
             mesh.vertex_pos[n:old_count] = old_mesh.vertex_pos[n:old_count]
             mesh.vertex_count = old_count
+            self.frames.wrote(np.arange(n, old_count), old_pos32[n:old_count])
         mesh.version = old_version + 1
         pos32 = self.positions32()
         changed = np.flatnonzero((old_pos32[: len(pos32)] != pos32[: len(old_pos32)]).any(axis=1))
@@ -248,3 +367,58 @@ class Session:
                       face_ids=faces.astype(np.uint32), face_vert=mesh.face_vert[faces].astype(np.uint32),
                       **self.corner_rows(faces))
         self._emit(fields, client, 0, 0.0, moved_ids=changed.astype(np.uint32), moved_pos=pos32[changed])
+        if self.colliders:
+            self.wake()
+
+    # -- soft-body controls (run on the worker) --------------------------------------------------------------
+
+    def physics_reply(self) -> Physics:
+        p = self.physics
+        return Physics(self.id, p.stiffness, p.damping, p.coupling, p.d, p.rate, self.soft.particle_count,
+                       len(self.colliders), self.seq)
+
+    def set_physics(self, client: str, **changes) -> Physics:
+        """Change soft-body parameters; ValueError (nothing changed) names a bad one. A new particle range d
+        rebuilds the decomposition, which is only defined on an untorn tissue: after a tear, reset first."""
+        changes = {k: float(v) for k, v in changes.items() if v is not None}
+        new = replace(self.physics, **changes).checked()
+        if "d" in changes and changes["d"] != self.physics.d:
+            if self.torn:
+                raise ValueError("d can only change on an untorn tissue (reset the session first)")
+            self.physics = new
+            self._rest_and_rebuild()
+        else:
+            self.physics = self.soft.set_params(**changes)
+        self.wake()
+        return self.physics_reply()
+
+    def _rest_and_rebuild(self) -> None:
+        """Put every vertex at its rest position (sent as a frame), then decompose afresh."""
+        m = self.mesh
+        n = m.vertex_count
+        m.vertex_pos[:n] = self.soft.rest_v[:n]
+        self._send_frame(final=True)
+        self.soft.release_all()
+        self.soft = SoftBody(m, self.physics)
+        self.physics = self.soft.params
+        self.grabbers.clear()
+        self.engine.rebuild_grid()
+
+    def place_collider(self, name: str, centre_world, radius: float) -> None:
+        if name not in self.colliders and len(self.colliders) >= self.limits.max_colliders:
+            raise ValueError(f"session {self.id} holds its cap of {self.limits.max_colliders} colliders")
+        c = np.asarray(centre_world, np.float64)
+        if not self._identity:
+            c = self._inverse[:3, :3] @ c + self._inverse[:3, 3]
+        self.colliders[name] = (c, float(radius))
+        self.wake()
+
+    def remove_collider(self, name: str) -> None:
+        if self.colliders.pop(name, None) is None:
+            raise KeyError(f"no collider {name!r} in session {self.id}")
+        self.wake()
+
+    def particles_reply(self) -> Particles:
+        a = self.soft.alive_particles()
+        return Particles(self.id, self.seq, self.soft.p_pos[a].astype(np.float32),
+                         self.soft.p_rest[a].astype(np.float32), self.soft.p_count[a].astype(np.uint32))

@@ -225,6 +225,9 @@ class SoftBody:
     def release(self, key) -> None:
         self.grabs.pop(key, None)
 
+    def release_all(self) -> None:
+        self.grabs.clear()
+
     def _hold(self, tools: dict) -> None:
         """Make the particles of every held vertex kinematic, moving it to its tool (plus the grab offset)."""
         self.p_kin[: self.p_high] = False
@@ -243,6 +246,8 @@ class SoftBody:
         """Advance by ``dt`` seconds: grabbed vertices go to their tools (``tools``: key -> tool position),
         ``spheres`` (rows x, y, z, radius, mesh frame) push the surface out. Writes the vertex positions into
         the mesh; returns the largest particle speed (m/s)."""
+        if len(self.rest_v) < self.mesh.vertex_capacity:  # the mesh grew outside a tear (a reset)
+            self._grow_vertices(self.mesh.vertex_capacity)
         self._hold(tools or {})
         if spheres is None:
             spheres = np.zeros((0, 4))

@@ -1,4 +1,4 @@
-"""Compile (or load from numba's on-disk cache) every tear kernel before the first real tear."""
+"""Compile (or load from numba's on-disk cache) every kernel a session runs, before the first real request."""
 
 from __future__ import annotations
 
@@ -12,17 +12,34 @@ from .engine import BladeSample, TearEngine
 
 
 def warm_up() -> float:
-    """Tear a tiny slab once with width 0 and once with a width; return the time it took in milliseconds."""
+    """Tear a tiny slab with width 0 and with a width, under a soft body that is grabbed, probed and framed,
+    the way a session does; return the time it took in milliseconds."""
+    from ..service.digest import face_total, vertex_total
+    from ..service.frames import FrameEncoder
+    from ..softbody.body import SoftBody
+
     t0 = time.perf_counter()
     pos, faces = slab(size=(0.04, 0.03, 0.01), cells=(4, 3, 1))
     for width in (0.0, 0.002):
         mesh = TissueMesh(pos, faces, {"uv": np.zeros((len(faces), 3, 2))})
         engine = TearEngine(mesh, width=width, record_lips=True)
+        soft = SoftBody(mesh)
+        frames = FrameEncoder(pos.min(axis=0), pos.max(axis=0), pos)
         for x in (-0.01, 0.0, 0.01):
             tip = np.array([x, 0.001 * x, -0.003])
-            engine.step(BladeSample(tip, tip + np.array([0.0, 0.0, 0.01]), True))
+            r = engine.step(BladeSample(tip, tip + np.array([0.0, 0.0, 0.01]), True))
+            if not r.record.is_empty:
+                soft.after_tear(r.record, r.root_corners, r.removed_corners, r.plane, r.lip_slots, r.lip_dirs,
+                                engine.tol.plane)
+                frames.wrote(r.record.vertex_ids, r.record.vertex_pos.astype(np.float32))
         engine.open(0.0005)
-    from ..service.digest import face_total, vertex_total
+        soft.grab("warm-up", pos[0], 0.01)
+        soft.step(1 / 90, {"warm-up": pos[0] + 0.001}, np.array([[0.0, 0.0, 0.0, 0.005]]))
+        frames.encode(mesh.vertex_count, mesh.vertex_pos, soft.ref)
+        soft.release("warm-up")
+        soft.settle(1.0)
+        frames.encode(mesh.vertex_count, mesh.vertex_pos, soft.ref, final=True)
+        engine.rebuild_grid()
     vertex_total(np.arange(len(pos)), pos.astype(np.float32))
     face_total(np.arange(len(faces)), faces.astype(np.uint32))
     return (time.perf_counter() - t0) * 1e3
