@@ -126,9 +126,10 @@ def wait_for(predicate, timeout: float, what: str, step: float = 0.01):
 
 
 def server_state(session):
-    """(float32 positions of slots 0 .. vertex_count-1, live face slots, their corners) of a session's mesh."""
+    """(float32 positions of slots 0 .. vertex_count-1 as the clients have them, live face slots, their corners)
+    of a session's mesh."""
     mesh = session.mesh
-    pos = mesh.vertex_pos[: mesh.vertex_count].astype(np.float32)
+    pos = session.positions32().copy()
     ids = mesh.alive_faces()
     return pos, np.asarray(ids), np.asarray(mesh.face_vert[ids])
 
@@ -206,14 +207,14 @@ def collect_deltas(client: LaceroClient, count: int, timeout: float = 10.0, sett
             _, data = client.deltas.get(timeout=left)
         except queue.Empty:
             break
-        out.append(client.decode_delta(data))
+        out.append(client.decode_update(data))
     end = time.monotonic() + settle
     while (left := end - time.monotonic()) > 0:
         try:
             _, data = client.deltas.get(timeout=left)
         except queue.Empty:
             break
-        out.append(client.decode_delta(data))
+        out.append(client.decode_update(data))
     return out
 
 

@@ -20,6 +20,8 @@ from pathlib import Path
 
 from lacero_protocol.cli_args import EXIT_BAD_INPUT, OneLineParser, finite_number
 
+DEFAULT_BLADE = 0.02  # the blade a session's creator reports when its gesture has no scalpel
+
 
 def build_parser() -> argparse.ArgumentParser:
     from lacero_protocol.zconf import DEFAULT_ENDPOINT, add_zenoh_arguments
@@ -28,11 +30,13 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     r = sub.add_parser("replay", help="replay a gesture against a server and check the mirror")
     r.add_argument("gesture", help="gesture file (JSON Lines), or the name of a shipped one: "
-                   "straight, curved, zigzag, stop_and_go, long")
+                   "straight, curved, zigzag, stop_and_go, long, grab, probe, tear_and_grab")
     r.add_argument("--session", default="default", help="session id (default 'default')")
     r.add_argument("--client", default=None, help="client id (default: a random one)")
     r.add_argument("--mesh", default=None, help="mesh file the server should load (default: built-in tissue)")
     r.add_argument("--width", type=finite_number("--width"), default=0.0, help="tear width in metres (default 0)")
+    r.add_argument("--d", type=finite_number("--d", strict=True), default=None,
+                   help="particle range of a new session in metres (default: the server's, 0.133 of the tissue)")
     r.add_argument("--speed", type=finite_number("--speed", strict=True), default=1.0, help="replay speed factor (default 1)")
     r.add_argument("--join-timeout", type=finite_number("--join-timeout", strict=True), default=30.0,
                    help="seconds to keep retrying the join (default 30)")
@@ -65,7 +69,7 @@ def _load_gesture(name: str):
     from lacero_protocol.gesture import load
 
     from . import gestures
-    if name in gestures.GESTURES:
+    if name in gestures.ALL:
         return load(gestures.path(name))
     return load(name)
 
@@ -79,8 +83,6 @@ def run_replay(args) -> tuple[int, dict | None]:
 
     try:
         gesture = _load_gesture(args.gesture)
-        if gesture.tool.kind != "scalpel":
-            raise GestureError(f"{args.gesture}:1: replay needs a scalpel gesture, got {gesture.tool.kind!r}")
         client_id = args.client or f"sim-{uuid.uuid4().hex[:8]}"
         from lacero_protocol.keys import check_id
         check_id(args.session, "--session")
@@ -99,7 +101,8 @@ def run_replay(args) -> tuple[int, dict | None]:
     with zsession:
         client = LaceroClient(zsession, args.session, client_id)
         try:
-            client.join(args.mesh, args.width, gesture.tool.blade_length, wait=args.join_timeout)
+            client.join(args.mesh, args.width, gesture.tool.blade_length or DEFAULT_BLADE, wait=args.join_timeout,
+                        d=getattr(args, "d", None))
             mirror = Mirror(client.snapshot())
             replayer, report = replay(client, gesture, mirror, speed=args.speed)
         except (ServerError, TimeoutError) as exc:
@@ -115,8 +118,9 @@ def run_replay(args) -> tuple[int, dict | None]:
 
 def print_report(report: dict) -> None:
     lat = report["latency_ms"]
-    print(f"replayed {report['poses']} poses ({report['active_poses']} active) on session {report['session']}: "
-          f"{report['deltas']} deltas applied, latency p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms, "
+    print(f"replayed {report['poses']} poses ({report['active_poses']} scalpel poses active) on session "
+          f"{report['session']}: {report['deltas']} deltas and {report['frames']} frames "
+          f"(mean {report['frame_bytes']['mean']} B) applied, latency p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms, "
           f"max {lat['max']:.2f} ms; {report['bytes_up']} B up, {report['bytes_down']} B down; "
           f"{report['mismatches']} digest mismatches, {report['missing']} missing, {report['resyncs']} resyncs")
 

@@ -1,4 +1,4 @@
-"""A thin Lacero client over Zenoh: join, snapshot, poses out, deltas in. What a headset does, in Python.
+"""A thin Lacero client over Zenoh: join, snapshot, poses out, deltas and frames in. What a headset does.
 
 Callbacks only enqueue (a slow callback would stall the Zenoh session); the caller drains the queue.
 """
@@ -12,8 +12,8 @@ import time
 import zenoh
 
 from lacero_protocol import keys
-from lacero_protocol.messages import (Ack, Control, Delta, Error, Join, Joined, Message, Pose, ProtocolError,
-                                      Snapshot, SnapshotRequest, decode)
+from lacero_protocol.messages import (Ack, Control, Delta, Error, Frame, Join, Joined, Message, Pose,
+                                      ProtocolError, Snapshot, SnapshotRequest, decode)
 
 log = logging.getLogger("lacero.sim")
 
@@ -68,10 +68,11 @@ class LaceroClient:
             return reply_msg
         return None
 
-    def join(self, mesh: str | None, width: float, blade_length: float, wait: float = 30.0) -> Joined:
+    def join(self, mesh: str | None, width: float, blade_length: float, wait: float = 30.0,
+             d: float | None = None) -> Joined:
         """Create or join the session, retrying for up to ``wait`` seconds while no server answers."""
         deadline = time.monotonic() + wait
-        msg = Join(self.client_id, mesh, width, blade_length)
+        msg = Join(self.client_id, mesh, width, blade_length, d)
         while True:
             reply = self.request(keys.join(self.session_id), msg, timeout=min(2.0, max(0.1, wait)))
             if isinstance(reply, Joined):
@@ -89,9 +90,10 @@ class LaceroClient:
             raise TimeoutError("no snapshot reply")
         return reply
 
-    def control(self, op: str, transform=None) -> Ack:
-        reply = self.request(keys.control(self.session_id), Control(self.client_id, op, transform))
-        if not isinstance(reply, Ack):
+    def control(self, op: str, transform=None, **fields) -> Message:
+        """A control op (PROTOCOL.md); its reply: ``ack``, or ``physics`` / ``particles`` for those ops."""
+        reply = self.request(keys.control(self.session_id), Control(self.client_id, op, transform, **fields))
+        if reply is None:
             raise TimeoutError(f"no reply to control {op!r}")
         return reply
 
@@ -100,9 +102,13 @@ class LaceroClient:
         self.bytes_up += len(data)
         self._pose_pub.put(data)
 
-    def decode_delta(self, data: bytes) -> Delta:
+    def decode_update(self, data: bytes) -> Delta | Frame:
+        """One message of the session's update stream: a delta (a tear, a reset) or a frame (soft-body motion)."""
         self.bytes_down += len(data)
-        return decode(data, max_bytes=1 << 30, expect=Delta)
+        msg = decode(data, max_bytes=1 << 30)
+        if not isinstance(msg, (Delta, Frame)):
+            raise ProtocolError(f"a {msg.KIND!r} message on the update stream", "unexpected_kind")
+        return msg
 
     def close(self) -> None:
         for decl in (self._pose_pub, self._delta_sub, self._pose_sub):

@@ -1,9 +1,11 @@
-"""Replay a recorded gesture against a server, mirror every delta, and measure.
+"""Replay a recorded gesture against a server, mirror every update, and measure.
 
 The replay joins (or creates) the session, fetches the snapshot, sends each sample as a pose at its recorded
-time (scaled by ``speed``), applies every delta to a local :class:`Mirror` and checks its digest. On a
-sequence gap it fetches a fresh snapshot and carries on. Latency is from a pose being sent to its delta
-being applied, on this client's clock.
+time (scaled by ``speed``), applies every delta and frame to a local :class:`Mirror` and checks its digest.
+On a sequence gap it fetches a fresh snapshot and carries on. Latency is from a scalpel pose being sent to
+its delta being applied, on this client's clock. Grabber and probe poses act through the soft body, whose
+motion arrives in frames; after the last sample the replay waits for the tissue to come to rest (the frames
+to stop) so the mirror ends on the server's resting state.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ import time
 from dataclasses import dataclass, field
 
 from lacero_protocol.gesture import Gesture
-from lacero_protocol.messages import Delta, Pose, ProtocolError
+from lacero_protocol.messages import Delta, Frame, Pose, ProtocolError
 from lacero_protocol.mirror import Mirror
 
 from .client import LaceroClient
@@ -29,6 +31,8 @@ def nearest_rank(values, pct: float) -> float:
 @dataclass
 class ReplayStats:
     deltas: int = 0
+    frames: int = 0
+    frame_bytes: list = field(default_factory=list)
     mismatches: int = 0
     gaps: int = 0
     resyncs: int = 0
@@ -46,6 +50,7 @@ class Replayer:
         self.mirror = mirror
         self.stats = ReplayStats()
         self.sent: dict[int, float] = {}
+        self.last_update = time.perf_counter()
 
     def drain(self, block_until: float | None = None) -> None:
         """Apply every queued delta (waiting until ``block_until`` for more, if given)."""
@@ -66,8 +71,9 @@ class Replayer:
                 return
 
     def _apply(self, data: bytes, arrived: float) -> None:
+        self.last_update = arrived
         try:
-            delta = self.client.decode_delta(data)
+            delta = self.client.decode_update(data)
         except ProtocolError:
             self.stats.mismatches += 1
             return
@@ -82,8 +88,12 @@ class Replayer:
                 return
         ok = self.mirror.apply(delta)
         now = time.perf_counter()
-        self.stats.deltas += 1
-        self._answered(delta, now, arrived)
+        if isinstance(delta, Frame):
+            self.stats.frames += 1
+            self.stats.frame_bytes.append(len(data))
+        else:
+            self.stats.deltas += 1
+            self._answered(delta, now, arrived)
         if not ok:  # the mirror is wrong: count it, and start again from a snapshot
             self.stats.mismatches += 1
             self._resync()
@@ -112,8 +122,11 @@ class Replayer:
 
 
 def replay(client: LaceroClient, gesture: Gesture, mirror: Mirror, speed: float = 1.0,
-           answer_timeout: float = 10.0) -> tuple[Replayer, dict]:
-    """Send the gesture's samples at their recorded times; return the replayer and the report."""
+           answer_timeout: float = 10.0, settle_timeout: float = 10.0, quiet: float = 0.5) -> tuple[Replayer, dict]:
+    """Send the gesture's samples at their recorded times; return the replayer and the report.
+
+    After the last sample, wait until every scalpel pose is answered, then until no update has come for
+    ``quiet`` seconds (the soft body is at rest), at most ``settle_timeout`` seconds."""
     r = Replayer(client, mirror)
     t0 = time.perf_counter()
     start_t = gesture.samples[0].t if gesture.samples else 0.0
@@ -122,12 +135,17 @@ def replay(client: LaceroClient, gesture: Gesture, mirror: Mirror, speed: float 
         r.drain(block_until=None)
         while (wait := due - time.perf_counter()) > 0:
             r.drain(block_until=time.perf_counter() + min(wait, 0.002))
-        pose = Pose(client.client_id, seq, time.time(), s.tool, s.p, s.q, s.active)
-        if s.active:
+        radius = s.radius or gesture.tool.radius or 0.0
+        pose = Pose(client.client_id, seq, time.time(), s.tool, s.p, s.q, s.active, radius)
+        if s.active and s.tool == "scalpel":
             r.sent[seq] = time.perf_counter()
         client.send_pose(pose)
     deadline = time.perf_counter() + answer_timeout
     while not r.all_answered() and time.perf_counter() < deadline:
+        r.drain(block_until=min(deadline, time.perf_counter() + 0.05))
+    deadline = time.perf_counter() + settle_timeout
+    moves = r.stats.frames > 0 or any(s.tool != "scalpel" for s in gesture.samples)
+    while moves and time.perf_counter() - r.last_update < quiet and time.perf_counter() < deadline:
         r.drain(block_until=min(deadline, time.perf_counter() + 0.05))
     r.drain()
     st = r.stats
@@ -140,6 +158,9 @@ def replay(client: LaceroClient, gesture: Gesture, mirror: Mirror, speed: float 
         "poses": len(gesture.samples),
         "active_poses": len(r.sent),
         "deltas": st.deltas,
+        "frames": st.frames,
+        "frame_bytes": {"mean": round(sum(st.frame_bytes) / len(st.frame_bytes)) if st.frame_bytes else 0,
+                        "max": max(st.frame_bytes) if st.frame_bytes else 0},
         "latency_ms": {"p50": round(nearest_rank(lat, 50), 3), "p99": round(nearest_rank(lat, 99), 3),
                        "max": round(max(lat), 3) if lat else 0.0},
         "arrival_ms": {"p50": round(nearest_rank(st.arrival_ms, 50), 3),

@@ -1,9 +1,11 @@
 """Recorded gestures: JSON Lines, one tool sample per line (specified in PROTOCOL.md, "Gesture files").
 
 Line 1 is the header ``{"format": "lacero-gesture", "version": 1, "tool": {"kind": "scalpel",
-"blade_length": L}}``. Every further line is a sample ``{"t": s, "p": [x, y, z], "q": [x, y, z, w],
-"active": true}`` in mesh units (metres), right-handed, quaternion in x, y, z, w order. A sample may name its
-tool (``"tool": "scalpel"``); unknown fields are ignored; a non-unit quaternion is normalised.
+"blade_length": L, "radius": R}}``. Every further line is a sample ``{"t": s, "p": [x, y, z], "q": [x, y, z,
+w], "active": true}`` in mesh units (metres), right-handed, quaternion in x, y, z, w order. A sample may name
+its tool (``"tool": "grabber"``) and its radius; unknown fields are ignored; a non-unit quaternion is
+normalised. ``blade_length`` is required when any sample is a scalpel's; ``radius`` (the probe's sphere, the
+grabber's reach) is optional.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ class ToolSpec:
     kind: str
     blade_length: float | None = None
     extra: dict = field(default_factory=dict)
+    radius: float | None = None  # probe sphere radius / grabber reach, metres (None: the server's default)
 
 
 @dataclass(frozen=True)
@@ -36,6 +39,16 @@ class GestureSample:
     q: tuple[float, float, float, float]  # unit quaternion, x, y, z, w
     active: bool
     tool: str
+    radius: float | None = None  # this sample's radius, when it gives one
+
+
+def _positive(obj: dict, key: str, where: str, what: str) -> float | None:
+    if key not in obj:
+        return None
+    value = _finite_number(obj[key], key, where)
+    if value is None or value <= 0:
+        raise GestureError(f"{where}: {what} must be a positive number of metres, got {json.dumps(obj[key])}")
+    return value
 
 
 @dataclass(frozen=True)
@@ -99,8 +112,11 @@ def parse_header(obj, where: str) -> ToolSpec:
             raise GestureError(f"{where}: scalpel blade_length must be a positive number of metres, "
                                f"got {json.dumps(blade)}")
         blade = value
-    extra = {k: v for k, v in tool.items() if k not in ("kind", "blade_length")}
-    return ToolSpec(kind=kind, blade_length=blade, extra=extra)
+    elif blade is not None:
+        blade = _positive(tool, "blade_length", where, "blade_length")
+    radius = _positive(tool, "radius", where, "tool radius")
+    extra = {k: v for k, v in tool.items() if k not in ("kind", "blade_length", "radius")}
+    return ToolSpec(kind=kind, blade_length=blade, extra=extra, radius=radius)
 
 
 def parse_sample(obj, where: str, default_tool: str, previous_t: float | None) -> GestureSample:
@@ -128,7 +144,8 @@ def parse_sample(obj, where: str, default_tool: str, previous_t: float | None) -
     tool = obj.get("tool", default_tool)
     if tool not in TOOL_KINDS:
         raise GestureError(f"{where}: tool must be one of {', '.join(TOOL_KINDS)}, got {tool!r}")
-    return GestureSample(t=float(t), p=p, q=q, active=active, tool=tool)
+    return GestureSample(t=float(t), p=p, q=q, active=active, tool=tool,
+                         radius=_positive(obj, "radius", where, "'radius'"))
 
 
 def loads(text: str, name: str = "<gesture>") -> Gesture:
@@ -145,6 +162,8 @@ def loads(text: str, name: str = "<gesture>") -> Gesture:
             header = parse_header(obj, where)
             continue
         s = parse_sample(obj, where, header.kind, last_t)
+        if s.tool == "scalpel" and header.blade_length is None:
+            raise GestureError(f"{where}: a scalpel sample needs the header's tool.blade_length")
         last_t = s.t
         samples.append(s)
     if header is None:
@@ -167,11 +186,15 @@ def dumps(gesture: Gesture) -> str:
     tool = {"kind": gesture.tool.kind, **gesture.tool.extra}
     if gesture.tool.blade_length is not None:
         tool["blade_length"] = gesture.tool.blade_length
+    if gesture.tool.radius is not None:
+        tool["radius"] = gesture.tool.radius
     lines = [json.dumps({"format": FORMAT, "version": VERSION, "tool": tool})]
     for s in gesture.samples:
         obj = {"t": round(s.t, 6), "p": [round(c, 7) for c in s.p], "q": [round(c, 7) for c in s.q],
                "active": s.active}
         if s.tool != gesture.tool.kind:
             obj["tool"] = s.tool
+        if s.radius is not None:
+            obj["radius"] = s.radius
         lines.append(json.dumps(obj))
     return "\n".join(lines) + "\n"

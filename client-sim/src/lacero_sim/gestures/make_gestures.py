@@ -1,8 +1,8 @@
-"""Generate the shipped scalpel gestures for the built-in default tissue.
+"""Generate the shipped gestures (scalpel, grabber and probe) for the built-in default tissue.
 
     python -m lacero_sim.gestures.make_gestures [--out DIR]
 
-writes one ``NAME.jsonl`` per gesture in ``lacero_sim.gestures.GESTURES`` into DIR (default: the package
+writes one ``NAME.jsonl`` per gesture in ``lacero_sim.gestures.ALL`` into DIR (default: the package
 folder, so a plain run regenerates the shipped files byte-for-byte). The output is deterministic: only the
 standard library and ``lacero_protocol`` are used, every coordinate is rounded to the 7 decimals that
 ``lacero_protocol.gesture.dumps`` writes, and sample ``i`` is at ``t = i / 90`` s.
@@ -24,7 +24,7 @@ from pathlib import Path
 
 from lacero_protocol.gesture import Gesture, GestureSample, ToolSpec, dumps
 
-from . import GESTURES
+from . import ALL
 
 RATE_HZ = 90.0
 SPEED = 0.18  # m/s
@@ -234,9 +234,96 @@ def long() -> Gesture:
     return _stroke(points)
 
 
+# -- grabber and probe gestures --------------------------------------------------------------------------------
+
+GRAB_REACH = 0.005
+PROBE_RADIUS = 0.008
+LEVEL = (0.0, 0.0, 0.0, 1.0)  # grabber and probe orientation does not matter; they are held level
+
+
+def _moves(a, b, seconds: float) -> list[tuple[float, float, float]]:
+    """Positions from a to b (exclusive of a, inclusive of b) at 90 Hz over ``seconds``, eased in and out."""
+    n = max(1, round(seconds * RATE_HZ))
+    out = []
+    for k in range(1, n + 1):
+        u = 0.5 - 0.5 * math.cos(math.pi * k / n)
+        out.append(tuple(a[i] + (b[i] - a[i]) * u for i in range(3)))
+    return out
+
+
+class ToolTrack:
+    """Samples of a gesture mixing tools; sample i gets t = i / RATE_HZ."""
+
+    def __init__(self, kind: str, blade_length: float | None = None, radius: float | None = None):
+        self.spec = ToolSpec(kind, blade_length, radius=radius)
+        self.samples: list[tuple] = []
+
+    def add(self, tool: str, p, active: bool, q=LEVEL) -> None:
+        self.samples.append((tool, tuple(_clean(c) for c in p), tuple(_clean(c) for c in q), active))
+
+    def path(self, tool: str, a, b, seconds: float, active: bool = True) -> None:
+        for p in _moves(a, b, seconds):
+            self.add(tool, p, active)
+
+    def wait(self, tool: str, p, seconds: float, active: bool) -> None:
+        for _ in range(round(seconds * RATE_HZ)):
+            self.add(tool, p, active)
+
+    def gesture(self) -> Gesture:
+        return Gesture(self.spec, tuple(GestureSample(i / RATE_HZ, p, q, active, tool)
+                                        for i, (tool, p, q, active) in enumerate(self.samples)))
+
+
+def grab() -> Gesture:
+    """A grabber pinches the top surface at (0, 0.01), lifts it 1.5 cm while pulling it 1 cm along +x over
+    0.5 s, holds 0.5 s, lets go, and waits 1.5 s (inactive samples) while the tissue springs back."""
+    t = ToolTrack("grabber", radius=GRAB_REACH)
+    start, top = (0.0, 0.01, 0.001), (0.01, 0.01, 0.016)
+    t.add("grabber", (0.0, 0.01, 0.011), False)
+    t.path("grabber", (0.0, 0.01, 0.011), start, 0.2, active=False)
+    t.add("grabber", start, True)
+    t.path("grabber", start, top, 0.5)
+    t.wait("grabber", top, 0.5, True)
+    t.wait("grabber", top, 1.5, False)
+    return t.gesture()
+
+
+def probe() -> Gesture:
+    """A probe sphere of radius 8 mm comes down on the top at (-0.02, 0), presses 4 mm in, slides 4 cm along
+    +x at 4 cm/s, lifts off, and waits 1.5 s while the tissue springs back."""
+    t = ToolTrack("probe", radius=PROBE_RADIUS)
+    r = PROBE_RADIUS
+    above, pressed = (-0.02, 0.0, r + 0.01), (-0.02, 0.0, r - 0.004)
+    t.add("probe", above, False)
+    t.path("probe", above, pressed, 0.3)
+    t.path("probe", pressed, (0.02, 0.0, r - 0.004), 1.0)
+    t.path("probe", (0.02, 0.0, r - 0.004), (0.02, 0.0, r + 0.01), 0.3)
+    t.wait("probe", (0.02, 0.0, r + 0.01), 1.5, False)
+    return t.gesture()
+
+
+def tear_and_grab() -> Gesture:
+    """A 6 cm straight tear along x at y = 0, then a grabber pinches the +y lip at its middle and pulls it
+    1 cm open along +y over 0.5 s, holds 0.3 s, lets go, and waits 1.5 s: the other lip stays."""
+    cut = line((-0.03, 0.0), (0.03, 0.0))
+    t = ToolTrack("scalpel", BLADE_LENGTH, radius=GRAB_REACH)
+    t.add("scalpel", (cut[0][0], cut[0][1], LIFT), False, UPRIGHT)
+    for x, y in cut:
+        t.add("scalpel", (x, y, -DEPTH), True, UPRIGHT)
+    t.add("scalpel", (cut[-1][0], cut[-1][1], LIFT), False, UPRIGHT)
+    lip, pulled = (0.0, 0.002, 0.0005), (0.0, 0.012, 0.0005)
+    t.path("grabber", (cut[-1][0], cut[-1][1], LIFT), (0.0, 0.002, LIFT), 0.3, active=False)
+    t.path("grabber", (0.0, 0.002, LIFT), lip, 0.2, active=False)
+    t.add("grabber", lip, True)
+    t.path("grabber", lip, pulled, 0.5)
+    t.wait("grabber", pulled, 0.3, True)
+    t.wait("grabber", pulled, 1.5, False)
+    return t.gesture()
+
+
 BUILDERS = {"straight": straight, "curved": curved, "zigzag": zigzag, "stop_and_go": stop_and_go,
-            "long": long}
-assert tuple(BUILDERS) == GESTURES, "BUILDERS and lacero_sim.gestures.GESTURES must list the same gestures"
+            "long": long, "grab": grab, "probe": probe, "tear_and_grab": tear_and_grab}
+assert tuple(BUILDERS) == ALL, "BUILDERS and lacero_sim.gestures.ALL must list the same gestures"
 
 
 def write_all(out: Path) -> list[Path]:
@@ -253,7 +340,7 @@ def write_all(out: Path) -> list[Path]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m lacero_sim.gestures.make_gestures",
-        description="Write the shipped scalpel gestures for the built-in default tissue (JSON Lines).")
+        description="Write the shipped gestures for the built-in default tissue (JSON Lines).")
     parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent, metavar="DIR",
                         help="directory to write NAME.jsonl into (default: the lacero_sim.gestures package)")
     args = parser.parse_args(argv)

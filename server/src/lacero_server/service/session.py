@@ -217,7 +217,8 @@ class Session:
             return
         self._slow_steps += 1
         if self._slow_steps >= SLEEP_STEPS:
-            soft.settle(1e-4 * self._size)
+            if not self.colliders:  # nothing else holds it: its equilibrium is the rest shape itself
+                soft.settle(1e-3 * self._size, SLEEP_SPEED_FRACTION * self._size)
             self._send_frame(final=True)  # what is left below the frame threshold, so mirrors end exact
             self.awake = False
 

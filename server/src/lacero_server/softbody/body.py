@@ -36,9 +36,9 @@ class PhysicsParams:
     rate: Hz, physics steps (and frames) per second.
     """
 
-    stiffness: float = 400.0
-    damping: float = 20.0
-    coupling: float = 0.5
+    stiffness: float = 1000.0  # about 5 Hz
+    damping: float = 40.0  # damping ratio about 0.6: one small overshoot, then rest
+    coupling: float = 0.3
     d: float | None = None
     rate: float = 90.0
     iterations: int = 4
@@ -98,10 +98,12 @@ class SoftBody:
         self.p_pos[:np_] = dec.centroid
         self.p_count[:np_] = dec.count
         self.p_alive[:np_] = True
-        self.pairs = np.zeros((0, 2), np.int64)
-        self.pair_len = np.zeros(0)
+        self.npairs = 0
         self._rebuild_pairs()
         self._lipside = np.zeros(cap, np.int8)
+        self._touched = np.empty(cap, np.int64)
+        self._info = np.zeros(2, np.int64)
+        self._widest = int(dec.vm_n.max(initial=0))
         self.grabs: dict[object, _Grab] = {}
         self.drift = 0.0  # largest vertex motion since mark_grid()
         self._grid_pos = mesh.vertex_pos.copy()
@@ -140,25 +142,36 @@ class SoftBody:
             new[:, : old.shape[1]] = old
             setattr(self, name, new)
 
-    def _rebuild_pairs(self, only: np.ndarray | None = None) -> None:
-        """Coupling pairs: all of them, or (with ``only``, a flag per particle) those of the flagged particles
-        recomputed while the others are kept."""
-        n = self.mesh.vertex_count
-        flags = np.zeros(0, np.bool_) if only is None else only
-        cap = max(256, 4 * len(self.pairs), 8 * self.p_high)
-        while True:
-            out = np.empty((cap, 2), np.int64)
-            k = kernels.coupling_pairs(self.vm_part, self.vm_n, n, flags, out)
+    def _rebuild_pairs(self, only: np.ndarray | None = None, verts: np.ndarray | None = None) -> None:
+        """Coupling pairs: all of them afresh, or (with ``only``, a flag per particle, and ``verts``, every
+        member of a flagged particle) those of the flagged particles recomputed while the others are kept."""
+        if only is not None:
+            k = kernels.update_pairs(self._pairs, self._pair_len, self.npairs, only, self.vm_part, self.vm_n,
+                                     verts, self.p_rest)
             if k >= 0:
+                self.npairs = k
+                return
+        everything = np.ones(len(self.p_rest), np.bool_)
+        verts = np.arange(self.mesh.vertex_count, dtype=np.int64)
+        cap = max(256, 2 * len(getattr(self, "_pairs", ())), 8 * self.p_high)
+        while True:
+            self._pairs = np.empty((cap, 2), np.int64)
+            self._pair_len = np.empty(cap)
+            k = kernels.update_pairs(self._pairs, self._pair_len, 0, everything, self.vm_part, self.vm_n, verts,
+                                     self.p_rest)
+            if k >= 0 and 2 * k <= cap:
                 break
             cap *= 2
-        fresh = out[:k]
-        if only is not None and len(self.pairs):
-            keep = ~(only[self.pairs[:, 0]] | only[self.pairs[:, 1]])
-            fresh = np.concatenate([self.pairs[keep], fresh])
-        self.pairs = np.ascontiguousarray(fresh)
-        diff = self.p_rest[self.pairs[:, 0]] - self.p_rest[self.pairs[:, 1]]
-        self.pair_len = np.sqrt((diff * diff).sum(axis=1))
+        self.npairs = k
+
+    @property
+    def pairs(self) -> np.ndarray:
+        """Coupled particle pairs (a < b), one row each."""
+        return self._pairs[: self.npairs]
+
+    @property
+    def pair_len(self) -> np.ndarray:
+        return self._pair_len[: self.npairs]
 
     # -- views ---------------------------------------------------------------------------------------------
 
@@ -263,13 +276,15 @@ class SoftBody:
         self.drift = max(self.drift, kernels.max_motion(n, self.mesh.vertex_pos, self._grid_pos, self.ref))
         return vmax
 
-    def settle(self, tol: float) -> bool:
-        """If every particle is within ``tol`` of rest and slower than ``tol`` per second, put them exactly at
-        rest (vertices back to their rest positions) and return True."""
+    def settle(self, tol: float, speed: float | None = None) -> bool:
+        """If nothing holds the tissue and every particle is within ``tol`` of rest and slower than ``speed``
+        (default: ``tol`` per second), put them exactly at rest (vertices back to their rest positions) and
+        return True."""
         a = self.alive_particles()
         if self.grabs or not len(a):
             return False
-        if self.max_displacement() > tol or np.abs(self.p_vel[a]).max() > tol:
+        speed = tol if speed is None else speed
+        if self.max_displacement() > tol or np.sqrt((self.p_vel[a] ** 2).sum(axis=1)).max() > speed:
             return False
         self.p_pos[a] = self.p_rest[a]
         self.p_vel[a] = 0.0
@@ -305,14 +320,18 @@ class SoftBody:
             self._grid_pos[record.vertex_ids] = record.vertex_pos
         if 2 * self.p_high > len(self.p_rest):
             self._alloc_particles(4 * self.p_high)
-        if int(self.vm_n[: m.vertex_count].max(initial=0)) >= self.vm_part.shape[1] - 1:
+        if self._widest >= self.vm_part.shape[1] - 1:
             self._grow_columns()
+        if len(self._touched) < len(self.rest_v):
+            self._touched = np.empty(len(self.rest_v), np.int64)
         high = kernels.tear_update(
             old_count, m.vertex_count, record.vertex_ids, record.face_vert, record.face_bary, root_corners,
             removed_corners, np.asarray(plane, np.float64), lip_slots, lip_dirs, float(eps), self.rest_v,
             m.vertex_pos, self.ref, self.vm_part, self.vm_n, self.vm_raw, self.vm_w, self.p_rest, self.p_pos,
-            self.p_vel, self.p_count, self.p_alive, self.p_high, self._affected, self._lipside)
+            self.p_vel, self.p_count, self.p_alive, self.p_high, self._affected, self._lipside, self._touched,
+            self._info)
         assert high >= 0, "particle capacity was ensured above"
         self.p_high = high
-        self._rebuild_pairs(self._affected[: len(self.p_rest)].copy())
-        self._affected[:] = False
+        self._widest = max(self._widest, int(self._info[1]))
+        self._rebuild_pairs(self._affected, self._touched[: self._info[0]])
+        self._affected[: high] = False

@@ -14,43 +14,59 @@ from numba import njit
 
 
 @njit(cache=True, nogil=True)
-def coupling_pairs(vm_part, vm_n, nvert, only, out):
-    """Unique pairs (a < b) of particles that share a vertex among slots [0, nvert). With ``only`` non-empty
-    (a bool per particle), only pairs with at least one flagged particle. Returns the pair count written to
-    ``out`` (n, 2), or -1 when ``out`` is too small."""
-    cap = out.shape[0]
+def update_pairs(pairs, pair_len, npairs, only, vm_part, vm_n, verts, p_rest):
+    """Coupling: one distance constraint per pair (a < b) of particles that share a vertex.
+
+    Drops the first ``npairs`` pairs that involve a particle flagged in ``only`` and appends every pair with a
+    flagged particle that shares one of the vertex slots ``verts`` (all members of the flagged particles),
+    with its rest length |rest_a - rest_b|. Returns the new pair count, or -1 when ``pairs`` is too small
+    (the kept pairs are then compacted but the new ones incomplete: rebuild from scratch with more room)."""
+    j = 0
+    for c in range(npairs):
+        a = pairs[c, 0]
+        b = pairs[c, 1]
+        if only[a] or only[b]:
+            continue
+        pairs[j, 0] = a
+        pairs[j, 1] = b
+        pair_len[j] = pair_len[c]
+        j += 1
+    cap = pairs.shape[0]
     size = 64
-    while size < 4 * cap:
+    while size < 4 * (cap - j) and size < (1 << 24):
         size *= 2
     table = np.full(size, -1, np.int64)
     mask = size - 1
-    n = 0
-    use_only = only.shape[0] > 0
-    for v in range(nvert):
+    for t in range(verts.shape[0]):
+        v = verts[t]
         k = vm_n[v]
         for i in range(k):
-            for j in range(i + 1, k):
+            for m in range(i + 1, k):
                 a = np.int64(vm_part[v, i])
-                b = np.int64(vm_part[v, j])
+                b = np.int64(vm_part[v, m])
                 if a == b:
                     continue
                 if a > b:
                     a, b = b, a
-                if use_only and not (only[a] or only[b]):
+                if not (only[a] or only[b]):
                     continue
                 key = (a << 32) | b
-                h = (key * 0x9E3779B97F4A7C15) & mask
+                h = (a * 1000003 + b * 7919) & mask
                 while table[h] != -1 and table[h] != key:
                     h = (h + 1) & mask
                 if table[h] == key:
                     continue
-                if n >= cap:
+                if j >= cap:
                     return -1
                 table[h] = key
-                out[n, 0] = a
-                out[n, 1] = b
-                n += 1
-    return n
+                pairs[j, 0] = a
+                pairs[j, 1] = b
+                dx = p_rest[a, 0] - p_rest[b, 0]
+                dy = p_rest[a, 1] - p_rest[b, 1]
+                dz = p_rest[a, 2] - p_rest[b, 2]
+                pair_len[j] = np.sqrt(dx * dx + dy * dy + dz * dz)
+                j += 1
+    return j
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -92,13 +108,15 @@ def _new_particle(p, q, p_alive, p_vel, affected, disp):
 @njit(cache=True, nogil=True)
 def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, removed_corners, plane, lip_slots,
                 lip_dirs, eps, rest_v, pos_v, ref, vm_part, vm_n, vm_raw, vm_w, p_rest, p_pos, p_vel, p_count,
-                p_alive, p_high, affected, lipside):
+                p_alive, p_high, affected, lipside, touched, info):
     """Update the particle map for one applied tear step (see SoftBody.after_tear for the rules).
 
     ``affected`` (bool per particle slot) is all False on entry; on return it flags every particle whose
     membership changed, including the new ones (the caller rebuilds their coupling, then clears it).
-    ``lipside`` (int8 per vertex slot) is all 0 on entry and on return. Returns the new particle high-water
-    mark, or -1 if the particle arrays have too few slots (nothing changed then)."""
+    ``lipside`` (int8 per vertex slot) is all 0 on entry and on return. ``touched`` (one int64 per vertex
+    slot) receives the vertices that belong to an affected particle; ``info`` gets their count and the most
+    particles any of them now has. Returns the new particle high-water mark, or -1 if the particle
+    arrays have too few slots (nothing changed then)."""
     ncol = vm_part.shape[1]
     # capacity first, so a failure changes nothing: a split takes at most one new slot per particle
     if 2 * p_high > p_rest.shape[0]:
@@ -182,6 +200,8 @@ def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, r
     nparticles = p_high
     nplus = np.zeros(nparticles, np.int64)
     nminus = np.zeros(nparticles, np.int64)
+    # the one pass over every vertex: the members of affected particles, with their sides
+    ntouched = 0
     for v in range(nvert):
         sv = 2
         for k in range(vm_n[v]):
@@ -190,6 +210,8 @@ def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, r
                 continue
             if sv == 2:
                 sv = _side(v, pos_v, plane, lipside, eps)
+                touched[ntouched] = v
+                ntouched += 1
             if sv > 0:
                 nplus[p] += 1
             elif sv < 0:
@@ -220,7 +242,9 @@ def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, r
     rest_sum = np.zeros((2 * nparticles, 3))
     cnt = np.zeros(2 * nparticles, np.int64)
     drop = np.zeros(ncol, np.bool_)
-    for v in range(nvert):
+    widest = 0
+    for t in range(ntouched):
+        v = touched[t]
         k0 = vm_n[v]
         sv = 2
         changed = False
@@ -275,6 +299,8 @@ def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, r
                 cnt[p] += 1
                 for a in range(3):
                     rest_sum[p, a] += rest_v[v, a]
+        if vm_n[v] > widest:
+            widest = vm_n[v]
     for p in range(high):
         if not affected[p]:
             continue
@@ -287,6 +313,8 @@ def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, r
             p_pos[p, a] = p_rest[p, a] + disp[p, a]
     for i in range(lip_slots.shape[0]):
         lipside[lip_slots[i]] = 0
+    info[0] = ntouched
+    info[1] = widest  # among the touched vertices: the only ones whose membership can have grown
     return high
 
 

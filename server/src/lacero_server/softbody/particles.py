@@ -21,7 +21,7 @@ import numpy as np
 from numba import njit
 
 #: initial columns of the vertex-major membership table (grown when a vertex needs more)
-INITIAL_COLUMNS = 16
+INITIAL_COLUMNS = 8
 
 
 @njit(cache=True, nogil=True)

@@ -1,0 +1,288 @@
+"""The soft body over the network: grabber, probe and collider tools, physics controls, and frames, between a
+real in-process server and clients on their own Zenoh sessions.
+
+The mirror must equal the server through tears and deformation together: every delta and frame is checked by
+its digest as it is applied, and the final states are compared bit for bit once the tissue is at rest.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from lacero_protocol import keys
+from lacero_protocol.messages import Control, Frame, Particles, Physics, Pose
+from lacero_protocol.mirror import Mirror
+from lacero_server.tear.warmup import warm_up
+from lacero_sim import gestures
+from lacero_sim.client import ServerError
+from lacero_sim.replay import Replayer, replay
+from service_util import (BLADE, assert_mirror_equals_server, client_session, collect_deltas, drain_to,
+                          lacero_client, pose, raw_error, running_server, stroke, wait_for, wait_idle)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _warm_kernels():
+    warm_up()
+
+
+def at_rest(session, timeout: float = 10.0) -> None:
+    wait_for(lambda: not session.awake, timeout, f"session {session.id} to come to rest")
+    wait_idle(session)
+
+
+def tool_pose(client: str, seq: int, tool: str, p, active: bool = True, radius: float = 0.0) -> Pose:
+    return Pose(client, seq, float(seq), tool, tuple(float(c) for c in p), (0.0, 0.0, 0.0, 1.0), active, radius)
+
+
+def follow(replayer: Replayer, session, timeout: float = 10.0) -> None:
+    """Apply updates until the mirror has everything the session has sent (read on its worker)."""
+    seq = {}
+    session.submit(lambda: seq.setdefault("seq", session.seq))
+    wait_idle(session)
+    drain_to(replayer, seq["seq"], timeout)
+
+
+def lip_pair(session):
+    """Two coincident vertices on the top surface at x = 0, y = 0 (the two lips of a tear along x), +y side
+    first, decided by the faces around each."""
+    m = session.mesh
+    n = m.vertex_count
+    p = session.soft.rest_v[:n]
+    ids = np.flatnonzero((np.abs(p[:, 0]) < 1e-9) & (np.abs(p[:, 1]) < 1e-9) & (p[:, 2] > -1e-9)
+                         & (session.soft.ref[:n] > 0))
+    assert len(ids) == 2, f"expected one pair of lip vertices, got {ids}"
+    faces = m.alive_faces()
+    side = []
+    for v in ids:
+        f = faces[(m.face_vert[faces] == v).any(axis=1)]
+        side.append(p[m.face_vert[f]].mean(axis=1)[:, 1].mean())
+    return (ids[0], ids[1]) if side[0] > 0 else (ids[1], ids[0])
+
+
+# -- the mirror through tears and deformation ---------------------------------------------------------------------
+
+
+def test_tear_and_grab_gesture_mirror_equals_server(tmp_path):
+    g = gestures.load("tear_and_grab")
+    with running_server(tmp_path) as (srv, ep), client_session(ep) as z, lacero_client(z, "tg", "hs") as c:
+        c.join(None, 0.0, g.tool.blade_length, wait=10.0)
+        session = srv.sessions["tg"]
+        replayer, report = replay(c, g, Mirror(c.snapshot()), speed=1.0)
+        at_rest(session)
+        follow(replayer, session)
+        scalpel = sum(1 for s in g.samples if s.active and s.tool == "scalpel")
+        assert report["deltas"] == report["active_poses"] == scalpel
+        assert report["frames"] > 20  # the lip was pulled open and sprang back
+        assert report["mismatches"] == report["missing"] == report["resyncs"] == 0
+        assert replayer.stats.frames == report["frames"]
+        assert_mirror_equals_server(replayer.mirror, session)
+        # at rest the final frame put every vertex back exactly where the tear left it (float32 of its rest)
+        n = session.mesh.vertex_count
+        ref = session.soft.ref[:n] > 0
+        np.testing.assert_array_equal(replayer.mirror.positions[:n][ref], session.soft.rest_v[:n][ref].astype(np.float32))
+
+
+def test_grabbed_lip_moves_and_the_other_lip_stays(tmp_path):
+    with running_server(tmp_path) as (srv, ep), client_session(ep) as z, lacero_client(z, "lips", "hs") as c:
+        c.join(None, 0.0, BLADE, wait=10.0)
+        session = srv.sessions["lips"]
+        replayer = Replayer(c, Mirror(c.snapshot()))
+        # through the whole 15 mm slab (the tip under its bottom), so the lips join only at the tear's ends
+        poses = stroke("hs", np.linspace(-0.03, 0.03, 31), y=0.0, z=-0.0185)
+        for p in poses:
+            c.send_pose(p)
+        c.send_pose(pose("hs", len(poses) + 1, (0.03, 0.0, 0.01), active=False))
+        wait_for(lambda: session.seq >= len(poses), 10, "the tear's deltas")
+        wait_idle(session)
+        plus, minus = lip_pair(session)
+        seq = len(poses) + 2
+        grab_at = np.array([0.0, 0.0015, 0.0005])  # just off the +y lip: the grabber takes that side
+        for k in range(46):  # 0.5 s at 90 Hz, 1 cm along +y
+            c.send_pose(tool_pose("hs", seq, "grabber", grab_at + [0.0, 0.01 * k / 45, 0.0], radius=0.004))
+            seq += 1
+            time.sleep(1 / 90)
+        time.sleep(0.3)
+        wait_idle(session)
+        rest = session.soft.rest_v
+        moved_plus = np.linalg.norm(session.mesh.vertex_pos[plus] - rest[plus])
+        moved_minus = np.linalg.norm(session.mesh.vertex_pos[minus] - rest[minus])
+        assert moved_plus > 0.008, moved_plus  # the held lip followed the grabber
+        assert moved_minus < 0.25 * moved_plus, (moved_plus, moved_minus)  # the other lip stayed
+        follow(replayer, session)
+        assert replayer.stats.mismatches == 0 and replayer.stats.frames > 10
+        # the mirror shows the wound open: the two lips are apart by about the pull
+        gap = np.linalg.norm(replayer.mirror.positions[plus] - replayer.mirror.positions[minus])
+        assert gap > 0.006, gap
+        c.send_pose(tool_pose("hs", seq, "grabber", grab_at + [0.0, 0.01, 0.0], active=False))
+        at_rest(session)
+        follow(replayer, session)
+        assert_mirror_equals_server(replayer.mirror, session)
+        assert np.linalg.norm(replayer.mirror.positions[plus] - replayer.mirror.positions[minus]) == 0.0
+
+
+def test_a_session_at_rest_sends_no_frames(tmp_path):
+    with running_server(tmp_path) as (srv, ep), client_session(ep) as z, lacero_client(z, "quiet", "hs") as c:
+        c.join(None, 0.0, BLADE, wait=10.0)
+        session = srv.sessions["quiet"]
+        assert not session.awake
+        assert collect_deltas(c, 0, settle=0.5) == []
+        # a probe pressed in, then lifted: frames while it moves, none after the tissue is at rest again
+        for seq in range(1, 31):
+            c.send_pose(tool_pose("hs", seq, "probe", (0.0, 0.0, 0.008 - 0.003 * min(seq, 15) / 15), radius=0.008))
+            time.sleep(1 / 90)
+        c.send_pose(tool_pose("hs", 31, "probe", (0.0, 0.0, 0.02), active=False))
+        at_rest(session)
+        got = collect_deltas(c, 1000, timeout=1.0, settle=0.2)
+        assert got and all(isinstance(m, Frame) for m in got)
+        assert collect_deltas(c, 0, settle=0.5) == []
+        assert session.seq == got[-1].seq
+
+
+# -- tools ----------------------------------------------------------------------------------------------------------
+
+
+def test_probe_pushes_the_surface_in_and_it_springs_back(tmp_path):
+    r = 0.008
+    with running_server(tmp_path) as (srv, ep), client_session(ep) as z, lacero_client(z, "probe", "hs") as c:
+        c.join(None, 0.0, BLADE, wait=10.0)
+        session = srv.sessions["probe"]
+        replayer = Replayer(c, Mirror(c.snapshot()))
+        centre = np.array([0.0, 0.0, r - 0.004])  # pressed 4 mm into the top
+        for seq in range(1, 91):
+            c.send_pose(tool_pose("hs", seq, "probe", centre + [0, 0, 0.004 * max(0, 30 - seq) / 30], radius=r))
+            time.sleep(1 / 90)
+        wait_idle(session)
+        pos = session.mesh.vertex_pos[: session.mesh.vertex_count]
+        drawn = session.soft.ref[: len(pos)] > 0
+        under = drawn & (np.linalg.norm(session.soft.rest_v[: len(pos)] - centre, axis=1) < r)
+        assert under.sum() > 5
+        assert pos[under, 2].max() < -0.001  # the dent is there
+        inside = np.linalg.norm(pos[drawn] - centre, axis=1)
+        assert inside.min() > r - 0.0015  # nothing is left deep inside the sphere
+        c.send_pose(tool_pose("hs", 91, "probe", centre, active=False))
+        at_rest(session)
+        follow(replayer, session)
+        assert replayer.stats.mismatches == 0
+        assert_mirror_equals_server(replayer.mirror, session)
+        n = session.mesh.vertex_count
+        np.testing.assert_array_equal(session.mesh.vertex_pos[:n][drawn], session.soft.rest_v[:n][drawn])
+
+
+def test_grab_in_the_air_holds_nothing_and_unknown_tools_change_nothing(tmp_path):
+    with running_server(tmp_path) as (srv, ep), client_session(ep) as z, lacero_client(z, "air", "hs") as c:
+        c.join(None, 0.0, BLADE, wait=10.0)
+        session = srv.sessions["air"]
+        digest = session.digest
+        for seq in range(1, 20):
+            c.send_pose(tool_pose("hs", seq, "grabber", (0.0, 0.0, 0.05 + 0.001 * seq), radius=0.005))
+        c.send_pose(Pose("hs", 20, 20.0, "hammer", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), True))
+        time.sleep(0.2)
+        at_rest(session)
+        assert session.digest == digest and session.seq == 0 and not session.soft.grabs
+
+
+def test_collider_rests_in_the_tissue_and_its_removal_lets_it_spring_back(tmp_path):
+    with running_server(tmp_path) as (srv, ep), client_session(ep) as z, lacero_client(z, "ball", "hs") as c:
+        c.join(None, 0.0, BLADE, wait=10.0)
+        session = srv.sessions["ball"]
+        replayer = Replayer(c, Mirror(c.snapshot()))
+        ack = c.control("place_collider", name="ball", centre=(0.01, 0.0, 0.007), radius=0.01)
+        assert ack.op == "place_collider"
+        at_rest(session, timeout=15)
+        follow(replayer, session)
+        assert_mirror_equals_server(replayer.mirror, session)  # at rest under the ball, mirror exact
+        pos = replayer.mirror.positions[: session.mesh.vertex_count]
+        below = np.linalg.norm(session.soft.rest_v[: len(pos)] - [0.01, 0.0, 0.007], axis=1) < 0.01
+        assert pos[below & (session.soft.ref[: len(pos)] > 0), 2].max() < -0.0015  # pressed in
+        assert c.control("get_physics").colliders == 1
+        err = pytest.raises(ServerError, c.control, "remove_collider", name="nosuch").value.error
+        assert err.code == "unknown_collider"
+        c.control("remove_collider", name="ball")
+        at_rest(session, timeout=15)
+        follow(replayer, session)
+        assert_mirror_equals_server(replayer.mirror, session)
+        n = session.mesh.vertex_count
+        drawn = session.soft.ref[:n] > 0
+        np.testing.assert_array_equal(replayer.mirror.positions[:n][drawn],
+                                      session.soft.rest_v[:n][drawn].astype(np.float32))
+        assert replayer.stats.mismatches == 0
+
+
+def test_collider_cap(tmp_path):
+    with running_server(tmp_path) as (srv, ep), client_session(ep) as z, lacero_client(z, "balls", "hs") as c:
+        c.join(None, 0.0, BLADE, wait=10.0)
+        session = srv.sessions["balls"]
+        cap = session.limits.max_colliders
+        for i in range(cap):
+            c.control("place_collider", name=f"b{i}", centre=(0.0, 0.0, 0.5), radius=0.001)
+        err = pytest.raises(ServerError, c.control, "place_collider", name="one-more", centre=(0.0, 0.0, 0.5),
+                            radius=0.001).value.error
+        assert err.code == "collider_cap"
+        c.control("place_collider", name="b0", centre=(0.0, 0.0, 0.6), radius=0.002)  # moving one is fine
+        assert c.control("get_physics").colliders == cap
+
+
+# -- physics controls -----------------------------------------------------------------------------------------------
+
+
+def test_physics_parameters_are_set_and_answered_with_the_values_in_force(tmp_path):
+    with running_server(tmp_path) as (srv, ep), client_session(ep) as z, lacero_client(z, "phys", "hs") as c:
+        c.join(None, 0.0, BLADE, wait=10.0)
+        session = srv.sessions["phys"]
+        first = c.control("get_physics")
+        assert isinstance(first, Physics)
+        assert (first.stiffness, first.damping, first.coupling, first.rate) == (1000.0, 40.0, 0.3, 90.0)
+        assert first.d == pytest.approx(0.12 / 7.5)  # the default range: 0.133 of the largest extent
+        assert first.particles == session.soft.particle_count > 10
+        got = c.control("set_physics", stiffness=250.0, damping=12.0, coupling=0.8, rate=120.0)
+        assert (got.stiffness, got.damping, got.coupling, got.rate, got.d) == (250.0, 12.0, 0.8, 120.0, first.d)
+        assert session.soft.params.stiffness == 250.0 and session.physics.rate == 120.0
+        for bad in (dict(stiffness=-1.0), dict(coupling=1.5), dict(rate=5.0), dict(d=0.0)):
+            err = pytest.raises(ServerError, c.control, "set_physics", **bad).value.error
+            assert err.code == "bad_physics" and next(iter(bad)) in err.message
+            assert c.control("get_physics") == got  # nothing changed
+        # a new range before the first tear decomposes afresh; after a tear it is refused
+        finer = c.control("set_physics", d=0.008)
+        assert finer.d == 0.008 and finer.particles > first.particles
+        for p in stroke("hs", np.linspace(-0.02, 0.02, 11)):
+            c.send_pose(p)
+        wait_for(lambda: session.seq >= 11, 10, "the tear")
+        err = pytest.raises(ServerError, c.control, "set_physics", d=0.02).value.error
+        assert err.code == "bad_physics" and "reset" in err.message
+        assert c.control("get_physics").d == 0.008
+        c.control("reset")
+        assert c.control("set_physics", d=0.02).d == 0.02
+
+
+def test_join_with_a_particle_range_and_a_bad_one(tmp_path):
+    with running_server(tmp_path) as (srv, ep), client_session(ep) as z, lacero_client(z, "fine", "hs") as c:
+        c.join(None, 0.0, BLADE, wait=10.0, d=0.01)
+        assert c.control("get_physics").d == 0.01
+        with lacero_client(z, "nope", "hs") as bad:
+            err = pytest.raises(ServerError, bad.join, None, 0.0, BLADE, wait=5.0, d=-1.0).value.error
+            assert err.code == "bad_physics" and "nope" not in srv.sessions
+
+
+def test_particles_reply(tmp_path):
+    with running_server(tmp_path) as (srv, ep), client_session(ep) as z, lacero_client(z, "parts", "hs") as c:
+        c.join(None, 0.0, BLADE, wait=10.0)
+        session = srv.sessions["parts"]
+        got = c.control("particles")
+        assert isinstance(got, Particles)
+        assert len(got.positions) == len(got.rest) == len(got.counts) == session.soft.particle_count
+        np.testing.assert_array_equal(got.positions, got.rest)  # at rest
+        members = session.soft.members()
+        assert sorted(got.counts.tolist()) == sorted(len(m) for m in members.values())
+
+
+def test_malformed_tool_controls_get_errors(tmp_path):
+    with running_server(tmp_path) as (srv, ep), client_session(ep) as z, lacero_client(z, "ctl", "hs") as c:
+        c.join(None, 0.0, BLADE, wait=10.0)
+        key = keys.control("ctl")
+        for msg in (Control("hs", "place_collider", name="b", centre=(0.0, 0.0, 0.0)),
+                    Control("hs", "remove_collider")):
+            assert raw_error(z, key, msg.encode()).code == "bad_message"
+        assert c.control("get_physics").colliders == 0
