@@ -39,7 +39,8 @@ Cases:
    content, a ``lacero_protocol.messages.Frame`` built as ``Session._send_frame`` builds it (digest kept up to
    date from the frames' changes), measured as ``len(frame.encode())``. Timeline: 0.5 s at rest; grab the
    vertex of case 3 and pull it 5 cm up over 1 s; hold 0.5 s; release and let it settle with the session's
-   sleep rule (up to 3 s; then ``settle`` and the final float32 frame); then 1 s more of steps. Peer: the same
+   sleep rule (up to 3 s; then, as ``Session._tick`` does with no collider, ``settle(1e-3 size, sleep speed)``
+   and the final float32 frame); then 1 s more of steps. Peer: the same
    frames with every vertex as float32 (12 B position + 4 B id), as an encoded Frame with the same envelope.
 
 Writes bench/results/softbody.json; the last line of stdout is the same JSON object. Reference meshes are read
@@ -421,8 +422,8 @@ def physics_case(src, d: float) -> dict:
         if blend_ok:
             t0 = time.perf_counter()
             try:
-                kernels.blend(n, soft.rest_v, soft.vm_part, soft.vm_n, soft.vm_w, soft.ref, soft.p_pos,
-                              soft.p_rest, blend_out)
+                kernels.blend(n, soft.rest_v, soft.vm_part, soft.vm_n, soft.vm_w, soft.p_pos, soft.p_rest,
+                              blend_out)
                 t_blend.append(ms_since(t0))
             except TypeError:  # the kernel's signature changed: leave this information figure out
                 blend_ok = False
@@ -505,7 +506,7 @@ def frames_case(src) -> dict:
         send("hold")
     pulled_by = float(np.linalg.norm(mesh.vertex_pos[v] - (tool0)))
     soft.release("grabber")
-    slow, slept_after = 0, None
+    slow, slept_after, snapped = 0, None, None
     for i in range(settle_max):  # the session's _tick with no tool: sleep after SLEEP_STEPS slow steps
         vmax = soft.step(DT, {}, spheres)
         send("settle")
@@ -513,8 +514,8 @@ def frames_case(src) -> dict:
             slow = 0
             continue
         slow += 1
-        if slow >= SLEEP_STEPS:
-            soft.settle(1e-4 * size)
+        if slow >= SLEEP_STEPS:  # as Session._tick with no collider
+            snapped = soft.settle(1e-3 * size, SLEEP_SPEED_FRACTION * size)
             send("final", final=True)
             slept_after = i + 1
             break
@@ -542,7 +543,7 @@ def frames_case(src) -> dict:
         "vertices": n, "particles": soft.particle_count, "d": soft.params.d, "rate_hz": RATE_HZ,
         "threshold_m": enc.threshold, "grabbed_vertex": v, "pull_m": PULL,
         "grabbed_vertex_moved_m": round(pulled_by, 5),
-        "settled_after_steps": slept_after, "settle_max_steps": settle_max,
+        "settled_after_steps": slept_after, "settle_max_steps": settle_max, "settle_snapped_to_rest": snapped,
         "pull": phase_stats({"pull"}), "pull_and_hold": phase_stats({"pull", "hold"}),
         "settle_and_final": phase_stats({"settle", "final"}),
         "whole_run": phase_stats({"rest_before", "pull", "hold", "settle", "final", "rest_after"}),

@@ -68,13 +68,15 @@ def test_names_and_paths():
     for name in NAMES:
         p = gestures.path(name)
         assert isinstance(p, Path) and p.is_file() and p.name == f"{name}.jsonl"
-    assert sorted(f.stem for f in PACKAGE_DIR.glob("*.jsonl")) == sorted(NAMES)
+    assert gestures.PHYSICS_GESTURES == ("grab", "probe", "tear_and_grab")
+    assert gestures.ALL == NAMES + gestures.PHYSICS_GESTURES
+    assert sorted(f.stem for f in PACKAGE_DIR.glob("*.jsonl")) == sorted(gestures.ALL)
 
 
 def test_unknown_name_is_a_value_error_naming_the_valid_ones():
     with pytest.raises(ValueError) as exc:
         gestures.path("spiral")
-    for name in ("spiral", *NAMES):
+    for name in ("spiral", *gestures.ALL):
         assert name in str(exc.value)
 
 
@@ -108,9 +110,43 @@ def test_generator_imports_only_stdlib_numpy_and_protocol():
 def test_regenerating_reproduces_the_shipped_bytes(tmp_path):
     subprocess.run([sys.executable, "-m", "lacero_sim.gestures.make_gestures", "--out", str(tmp_path)],
                    check=True, timeout=120, capture_output=True)
-    assert sorted(f.name for f in tmp_path.iterdir()) == sorted(f"{n}.jsonl" for n in NAMES)
-    for name in NAMES:
+    assert sorted(f.name for f in tmp_path.iterdir()) == sorted(f"{n}.jsonl" for n in gestures.ALL)
+    for name in gestures.ALL:
         assert (tmp_path / f"{name}.jsonl").read_bytes() == gestures.path(name).read_bytes(), name
+
+
+# -- the soft-body gestures -------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name,tools,radius", [("grab", {"grabber"}, 0.005), ("probe", {"probe"}, 0.008),
+                                               ("tear_and_grab", {"scalpel", "grabber"}, 0.005)])
+def test_soft_body_gestures(name, tools, radius):
+    g = gestures.load(name)
+    assert {s.tool for s in g.samples} == tools and g.tool.radius == radius
+    ts = [s.t for s in g.samples]
+    assert all(b > a for a, b in zip(ts, ts[1:])) and ts[1] == pytest.approx(1 / 90, abs=1e-6)
+    assert not g.samples[0].active and not g.samples[-1].active  # starts and ends let go
+    # a grabber or probe moves as a hand does (at most 3.5 mm per 90 Hz sample, 32 cm/s; the scalpel plunges in
+    # and lifts out in one sample, as in the scalpel gestures), and the tools stay over the slab
+    for a, b in zip(g.samples, g.samples[1:]):
+        if b.tool != "scalpel":
+            assert math.dist(a.p, b.p) <= 0.0035
+    for s in g.samples:
+        assert abs(s.p[0]) <= 0.05 and abs(s.p[1]) <= 0.03 and s.p[2] <= 0.03
+    active = [s for s in g.samples if s.active]
+    # it lets go at least a second before its end, so a replay sees the tissue spring back
+    assert g.samples[-1].t - active[-1].t >= 1.0
+
+
+def test_tear_and_grab_cuts_first_then_pulls_one_lip_away_from_the_cut():
+    g = gestures.load("tear_and_grab")
+    kinds = [s.tool for s in g.samples]
+    first_grab = kinds.index("grabber")
+    assert set(kinds[:first_grab]) == {"scalpel"} and set(kinds[first_grab:]) == {"grabber"}
+    cut = [s for s in g.samples if s.tool == "scalpel" and s.active]
+    assert len(cut) == 31 and all(s.p[1] == 0.0 and s.p[2] == -0.004 for s in cut)
+    held = [s for s in g.samples if s.tool == "grabber" and s.active]
+    assert held[0].p[1] > 0 and held[-1].p[1] - held[0].p[1] == pytest.approx(0.01)  # +y lip pulled 1 cm
 
 
 @pytest.mark.parametrize("name", NAMES)

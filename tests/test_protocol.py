@@ -35,6 +35,8 @@ def from_description(desc: dict) -> M.Message:
             values[name] = arr.reshape(-1, cols) if cols else arr.reshape(-1)
         elif name == "digest":
             values[name] = v["uint64"]
+        elif ftype == "bin":
+            values[name] = bytes.fromhex(v["bytes_hex"])
         elif isinstance(v, list):
             values[name] = tuple(v)
         else:
@@ -98,6 +100,10 @@ def test_digest_vector_and_the_golden_delta_update():
     expect = [np.float32(o + float(q) * s) for o, q, s in zip(frame.origin, frame.q[0], frame.step)]
     assert mirror.positions[3].tolist() == [float(x) for x in expect]
     assert mirror.positions[4].tolist() == frame.exact_pos[0].tolist()
+    masked = M.decode((VECTORS / "frame_mask.msgpack").read_bytes())
+    assert masked.slots().tolist() == [1, 3]
+    assert mirror.apply(masked)
+    assert mirror.digest == mirror.full_digest()
 
 
 def test_frame_quantisation_is_exact_for_float32_steps():
@@ -207,8 +213,14 @@ def _raw(**body):
     (_raw(v=1, kind="pose", client="c", seq=1, t=0.0, tool="probe", p=[0, 0, 0], q=[0, 0, 0, 1], active=True,
           radius=-0.01), "bad_pose"),
     (_raw(v=1, kind="frame", session="s", seq=2, prev=1, version=0, t=0.0, origin=[0, 0, 0], step=[1, 1, 1],
-          ids=np.zeros(2, np.uint32).tobytes(), q=np.zeros((1, 3), np.uint16).tobytes(), exact_ids=b"",
+          ids=np.zeros(2, np.uint32).tobytes(), mask=b"", q=np.zeros((1, 3), np.uint16).tobytes(), exact_ids=b"",
           exact_pos=b"", digest=0), "bad_message"),
+    (_raw(v=1, kind="frame", session="s", seq=2, prev=1, version=0, t=0.0, origin=[0, 0, 0], step=[1, 1, 1],
+          ids=np.ones(1, np.uint32).tobytes(), mask=b"\x01", q=np.zeros((1, 3), np.uint16).tobytes(),
+          exact_ids=b"", exact_pos=b"", digest=0), "bad_message"),
+    (_raw(v=1, kind="frame", session="s", seq=2, prev=1, version=0, t=0.0, origin=[0, 0, 0], step=[1, 1, 1],
+          ids=b"", mask=b"\x03", q=np.zeros((1, 3), np.uint16).tobytes(), exact_ids=b"", exact_pos=b"",
+          digest=0), "bad_message"),
 ])
 def test_malformed_messages_raise_one_protocol_error(data, code):
     with pytest.raises(M.ProtocolError) as err:

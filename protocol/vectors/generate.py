@@ -44,6 +44,11 @@ def vectors():
     framed = np.concatenate([POSITIONS, new_pos])
     framed[3], framed[4] = moved[0], outside[0]
     f_after = dg.full_digest(framed, np.array([0, 1, 2], np.uint32), np.concatenate([FACES[:1], after_faces]))
+    # then a frame naming its slots 1 and 3 by a mask (bits 1 and 3 of byte 0)
+    q_mask = np.array([[43690, 21845, 29789], [43000, 43000, 30000]], np.uint16)
+    masked = framed.copy()
+    masked[[1, 3]] = dequantise(q_mask, origin, step)
+    m_after = dg.full_digest(masked, np.array([0, 1, 2], np.uint32), np.concatenate([FACES[:1], after_faces]))
     return {
         "join": Join("headset-1", None, 0.002, 0.02),
         "join_physics": Join("headset-1", None, 0.0, 0.02, d=0.016),
@@ -68,8 +73,10 @@ def vectors():
                              True, radius=0.005),
         "pose_probe": Pose("headset-1", 13, 1765584001.011, "probe", (0.005, 0.005, 0.006), (0.0, 0.0, 0.0, 1.0),
                            True, radius=0.008),
-        "frame": Frame("demo", 3, 2, 1, 0.5, origin, step, np.array([3], np.uint32), q, np.array([4], np.uint32),
-                       outside, f_after),
+        "frame": Frame("demo", 3, 2, 1, 0.5, origin, step, np.array([3], np.uint32), b"", q,
+                       np.array([4], np.uint32), outside, f_after),
+        "frame_mask": Frame("demo", 4, 3, 1, 0.511, origin, step, np.zeros(0, np.uint32), bytes([0b00001010]),
+                            q_mask, np.zeros(0, np.uint32), np.zeros((0, 3), np.float32), m_after),
         "control_reset": Control("headset-1", "reset"),
         "control_physics": Control("headset-1", "set_physics", stiffness=300.0, damping=15.0, coupling=0.6),
         "control_collider": Control("headset-1", "place_collider", name="ball", centre=(0.005, 0.005, 0.012),
@@ -88,6 +95,8 @@ def describe(msg) -> dict:
         value = getattr(msg, name)
         if ftype in _DTYPES:
             out[name] = {"dtype": _DTYPES[ftype] + " little-endian", "rows": np.asarray(value).tolist()}
+        elif isinstance(value, bytes):
+            out[name] = {"bytes_hex": value.hex()}
         elif isinstance(value, tuple):
             out[name] = list(value)
         elif name == "digest":

@@ -2,7 +2,8 @@
 
 Commands:
     replay GESTURE [--session ID] [--mesh PATH] [--width W] [--speed X] [--json] [zenoh flags]
-    demo [--out-dir DIR]   start a server, replay the curved incision on the default tissue, show the result
+    demo [--out-dir DIR]   start a server, replay the curved incision and a grab on the default tissue, show the
+                           result
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_zenoh_arguments(r)
     r.set_defaults(connect_default=[DEFAULT_ENDPOINT])
 
-    d = sub.add_parser("demo", help="start a server and replay the curved incision against it")
+    d = sub.add_parser("demo", help="start a server, replay the curved incision and a grab against it")
     d.add_argument("--out-dir", type=Path, default=Path("out"), help="where the torn mesh goes (default out/)")
     d.add_argument("--gesture", default="curved", help="shipped gesture or file (default curved)")
     d.add_argument("--width", type=finite_number("--width"), default=0.002, help="tear width (default 0.002 m)")
@@ -157,12 +158,16 @@ def cmd_demo(args) -> int:
         server = subprocess.Popen([str(exe), "serve", "-l", endpoint, "--idle-timeout", "60"],
                                   stdout=log_file, stderr=subprocess.STDOUT)
         try:
-            ns = argparse.Namespace(gesture=args.gesture, session="demo", client="headset-1", mesh=None,
-                                    width=args.width, speed=1.0, join_timeout=180.0,
-                                    out=args.out_dir / "demo_torn.obj", json=False, mode="peer",
-                                    connect=[endpoint], listen=None, config=None, multicast_scouting=False,
-                                    _listen_default=[])
-            code, report = run_replay(ns)
+            common = dict(session="demo", mesh=None, width=args.width, speed=1.0, join_timeout=180.0, json=False,
+                          mode="peer", connect=[endpoint], listen=None, config=None, multicast_scouting=False,
+                          _listen_default=[], d=None)
+            code, report = run_replay(argparse.Namespace(gesture=args.gesture, client="headset-1", out=None,
+                                                         **common))
+            soft = None
+            if report is not None and code == 0:
+                # a second headset pinches the tissue beside the incision, lifts it and lets go
+                code, soft = run_replay(argparse.Namespace(gesture="grab", client="headset-2",
+                                                           out=args.out_dir / "demo_torn.obj", **common))
         finally:
             server.send_signal(signal.SIGTERM)
             try:
@@ -170,9 +175,10 @@ def cmd_demo(args) -> int:
             except subprocess.TimeoutExpired:
                 server.kill()
                 server.wait()
-    if report is None:
+    if report is None or soft is None:
         print(f"the replay failed; the server's log is in {log_path}", file=sys.stderr)
         return code or 1
+    report["soft_body"] = soft
     (args.out_dir / "demo_report.json").write_text(json.dumps(report, indent=1) + "\n")
     lat = report["latency_ms"]
     print("\n".join([
@@ -187,8 +193,14 @@ def cmd_demo(args) -> int:
         f"max {lat['max']:.2f} ms (a 90 Hz frame is 11.1 ms)",
         f"  traffic   {report['bytes_up']} bytes up, {report['bytes_down']} bytes down "
         f"(snapshot included)",
-        f"  result    mirror has {report['faces']} faces, {report['vertices']} vertex slots, digest {report['digest']}",
-        f"  wrote     {report['out']} (open it in any mesh viewer), {args.out_dir / 'demo_report.json'}, "
+        f"  soft body a second headset replays 'grab': it pinches the tissue 1 cm beside the incision, lifts it "
+        f"1.5 cm, lets go;",
+        f"            {soft['frames']} frames of moved vertices (16-bit positions, mean {soft['frame_bytes']['mean']} B, "
+        f"max {soft['frame_bytes']['max']} B) at 90 Hz, {soft['mismatches']} digest mismatches; "
+        + ("it sprang back and came to rest exactly where it was (same digest as before the grab)"
+           if soft["digest"] == report["digest"] else "it has NOT come back to its torn rest shape"),
+        f"  result    mirror has {soft['faces']} faces, {soft['vertices']} vertex slots, digest {soft['digest']}",
+        f"  wrote     {soft['out']} (open it in any mesh viewer), {args.out_dir / 'demo_report.json'}, "
         f"{log_path}",
         f"  done in {time.perf_counter() - t0:.1f} s; the server has stopped",
     ]))

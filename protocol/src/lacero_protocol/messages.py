@@ -54,6 +54,10 @@ def _check(kind: str, name: str, ftype: str, value):
         if dtype == "<f4" and len(arr) and not np.isfinite(arr).all():
             raise ProtocolError(f"{kind}.{name} holds NaN or infinity")
         return arr
+    if ftype == "bin":
+        if not isinstance(value, (bytes, bytearray)):
+            raise ProtocolError(f"{kind}.{name} must be binary")
+        return bytes(value)
     if ftype == "str":
         if type(value) is not str:
             raise ProtocolError(f"{kind}.{name} must be a string")
@@ -271,14 +275,16 @@ class Control(Message):
 class Frame(Message):
     """Vertex positions the soft body moved, on the session's update stream (after the delta ``prev``).
 
-    Positions are quantised to 16 bits per axis in the session's box: slot ``ids[i]`` is drawn at
-    ``float32(origin + q[i] * step)`` per axis, computed in float64 (``step`` values are float32 numbers,
-    so the product is exact). Vertices outside the box come as float32 in ``exact_ids``/``exact_pos``."""
+    The quantised slots are ``ids``, or, when that is smaller, the set bits of ``mask`` (slot i is bit i % 8
+    of byte i // 8), ascending. Their positions are quantised to 16 bits per axis in the session's box: the
+    k-th slot is drawn at ``float32(origin + q[k] * step)`` per axis, computed in float64 (``step`` values are
+    float32 numbers, so the product is exact). Vertices outside the box come as float32 in
+    ``exact_ids``/``exact_pos``."""
 
     KIND: ClassVar[str] = "frame"
     FIELDS: ClassVar = (("session", "str"), ("seq", "int"), ("prev", "int"), ("version", "int"), ("t", "float"),
-                        ("origin", "vec3"), ("step", "vec3"), ("ids", "u4"), ("q", "u2x3"), ("exact_ids", "u4"),
-                        ("exact_pos", "f4x3"), ("digest", "uint64"))
+                        ("origin", "vec3"), ("step", "vec3"), ("ids", "u4"), ("mask", "bin"), ("q", "u2x3"),
+                        ("exact_ids", "u4"), ("exact_pos", "f4x3"), ("digest", "uint64"))
     session: str
     seq: int
     prev: int
@@ -287,10 +293,18 @@ class Frame(Message):
     origin: tuple
     step: tuple
     ids: np.ndarray
+    mask: bytes
     q: np.ndarray
     exact_ids: np.ndarray
     exact_pos: np.ndarray
     digest: int
+
+    def slots(self) -> np.ndarray:
+        """The quantised slots, in the order of ``q``: ``ids``, or the set bits of ``mask``."""
+        if len(self.ids) or not self.mask:
+            return self.ids
+        bits = np.unpackbits(np.frombuffer(self.mask, np.uint8), bitorder="little")
+        return np.flatnonzero(bits).astype(np.uint32)
 
     def positions(self) -> np.ndarray:
         """The float32 positions of ``ids``, dequantised exactly as PROTOCOL.md specifies."""
@@ -426,7 +440,9 @@ def _validate(msg: Message) -> None:
     if isinstance(msg, Pose) and msg.radius < 0:
         raise ProtocolError("pose.radius must be >= 0", "bad_pose")
     if isinstance(msg, Frame):
-        if len(msg.q) != len(msg.ids) or len(msg.exact_pos) != len(msg.exact_ids):
+        if len(msg.ids) and msg.mask:
+            raise ProtocolError("frame has both ids and a mask (one of them must be empty)")
+        if len(msg.q) != len(msg.slots()) or len(msg.exact_pos) != len(msg.exact_ids):
             raise ProtocolError("frame position rows do not match its ids")
         if msg.seq != msg.prev + 1:
             raise ProtocolError("frame.seq must be frame.prev + 1")

@@ -121,7 +121,8 @@ class Mirror:
     def _apply_frame(self, frame: Frame) -> bool:
         if frame.prev != self.seq:
             raise ProtocolError(f"frame {frame.seq} follows {frame.prev}, the mirror is at {self.seq}", "gap")
-        ids = np.concatenate([frame.ids, frame.exact_ids]) if len(frame.exact_ids) else frame.ids
+        slots = frame.slots()
+        ids = np.concatenate([slots, frame.exact_ids]) if len(frame.exact_ids) else slots
         if len(ids) and ids.max() >= self.vertex_count:
             raise ProtocolError("frame moves a vertex slot that does not exist", "bad_delta")
         if len(np.unique(ids)) != len(ids):

@@ -21,6 +21,7 @@ from lacero_protocol.messages import dequantise
 from .digest import vertex_total
 
 THRESHOLD = 1e-4  # metres
+_NO_IDS = np.zeros(0, np.uint32)
 QMAX = 65535
 
 
@@ -74,8 +75,9 @@ class FrameEncoder:
         self.sent32[ids] = pos32
 
     def encode(self, nvert: int, pos: np.ndarray, ref: np.ndarray, final: bool = False):
-        """The next frame's content, or None when nothing moved enough: (ids, q, exact_ids, exact_pos, digest
-        change). ``sent32`` is updated to what the frame makes the clients draw."""
+        """The next frame's content, or None when nothing moved enough: (ids, mask, q, exact_ids, exact_pos,
+        digest change), with the quantised slots as ``ids`` or as ``mask`` bits, whichever is smaller.
+        ``sent32`` is updated to what the frame makes the clients draw."""
         k = moved_vertices(nvert, pos, self.sent32, ref, self.threshold ** 2, final, self._ids)
         if k == 0:
             return None
@@ -94,4 +96,8 @@ class FrameEncoder:
         new32 = np.concatenate([new_q, new_x])
         change = dg.sub(vertex_total(order, new32), vertex_total(order, self.sent32[order]))
         self.sent32[order] = new32
-        return qi.astype(np.uint32), q, xi.astype(np.uint32), new_x, change
+        if 4 * len(qi) > (nvert + 7) // 8:  # a bit per slot is smaller than 4 bytes per moved one
+            bits = np.zeros(nvert, np.uint8)
+            bits[qi] = 1
+            return _NO_IDS, np.packbits(bits, bitorder="little").tobytes(), q, xi.astype(np.uint32), new_x, change
+        return qi.astype(np.uint32), b"", q, xi.astype(np.uint32), new_x, change

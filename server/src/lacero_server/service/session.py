@@ -207,7 +207,7 @@ class Session:
             self._next_tick = now + dt
         soft = self.soft
         vmax = soft.step(dt, self.grabbers, self._spheres())
-        self.engine.grid_slack = soft.drift
+        self.engine.grid_slack = 2.0 * soft.drift  # faces entered since the rebuild may have moved twice as far
         if soft.drift > 0.5 * self.engine.grid.cell:
             self.engine.rebuild_grid()
             soft.mark_grid()
@@ -227,10 +227,10 @@ class Session:
         out = self.frames.encode(m.vertex_count, m.vertex_pos, self.soft.ref, final)
         if out is None:
             return
-        ids, q, exact_ids, exact_pos, change = out
+        ids, mask, q, exact_ids, exact_pos, change = out
         self.digest = dg.add(self.digest, change)
         frame = Frame(self.id, self.seq + 1, self.seq, m.version, self.soft.time, self.frames.origin,
-                      self.frames.step, ids, q, exact_ids, exact_pos, self.digest)
+                      self.frames.step, ids, mask, q, exact_ids, exact_pos, self.digest)
         self.seq = frame.seq
         self._publish(frame.encode())
 

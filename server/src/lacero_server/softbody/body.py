@@ -105,8 +105,7 @@ class SoftBody:
         self._info = np.zeros(2, np.int64)
         self._widest = int(dec.vm_n.max(initial=0))
         self.grabs: dict[object, _Grab] = {}
-        self.drift = 0.0  # largest vertex motion since mark_grid()
-        self._grid_pos = mesh.vertex_pos.copy()
+        self._drift = np.zeros(1)  # largest vertex motion since mark_grid()
         self._scratch = np.zeros((len(self.p_rest), 4))
         self.time = 0.0
 
@@ -114,7 +113,7 @@ class SoftBody:
 
     def _alloc_particles(self, cap: int) -> None:
         old = getattr(self, "p_rest", None)
-        arrays = dict(p_rest=(3, np.float64), p_pos=(3, np.float64), p_vel=(3, np.float64),
+        arrays = dict(p_rest=(3, np.float64), p_pos=(3, np.float64), p_vel=(3, np.float64), p_mark=(3, np.float64),
                       p_target=(3, np.float64), p_count=(0, np.int64), p_alive=(0, np.bool_), p_kin=(0, np.bool_),
                       _affected=(0, np.bool_))
         for name, (cols, dtype) in arrays.items():
@@ -126,7 +125,7 @@ class SoftBody:
         self._scratch = np.zeros((cap, 4))
 
     def _grow_vertices(self, cap: int) -> None:
-        for name in ("rest_v", "vm_part", "vm_n", "vm_raw", "vm_w", "ref", "_lipside", "_grid_pos"):
+        for name in ("rest_v", "vm_part", "vm_n", "vm_raw", "vm_w", "ref", "_lipside", "_touched"):
             old = getattr(self, name)
             if len(old) >= cap:
                 continue
@@ -271,10 +270,15 @@ class SoftBody:
                                     self.p_rest[:hi], self.p_pos[:hi], self.p_vel[:hi], self.p_alive[:hi],
                                     self.p_kin[:hi], self.p_target[:hi], self.pairs, self.pair_len,
                                     np.ascontiguousarray(spheres, np.float64), n, self.rest_v, self.vm_part,
-                                    self.vm_n, self.vm_w, self.ref, self.mesh.vertex_pos, self._scratch)
+                                    self.vm_n, self.vm_w, self.ref, self.mesh.vertex_pos, self._scratch,
+                                    self.p_mark[:hi], self._drift)
         self.time += dt
-        self.drift = max(self.drift, kernels.max_motion(n, self.mesh.vertex_pos, self._grid_pos, self.ref))
         return vmax
+
+    @property
+    def drift(self) -> float:
+        """The largest distance a drawn vertex has moved since :meth:`mark_grid`."""
+        return float(self._drift[0])
 
     def settle(self, tol: float, speed: float | None = None) -> bool:
         """If nothing holds the tissue and every particle is within ``tol`` of rest and slower than ``speed``
@@ -289,15 +293,15 @@ class SoftBody:
         self.p_pos[a] = self.p_rest[a]
         self.p_vel[a] = 0.0
         n = self.mesh.vertex_count
-        kernels.blend(n, self.rest_v, self.vm_part, self.vm_n, self.vm_w, self.ref, self.p_pos, self.p_rest,
+        kernels.blend(n, self.rest_v, self.vm_part, self.vm_n, self.vm_w, self.p_pos, self.p_rest,
                       self.mesh.vertex_pos)
         return True
 
     def mark_grid(self) -> None:
         """The tear engine's face grid was rebuilt from the current positions: measure drift from here."""
-        n = self.mesh.vertex_count
-        self._grid_pos[:n] = self.mesh.vertex_pos[:n]
-        self.drift = 0.0
+        hi = self.p_high
+        self.p_mark[:hi] = self.p_pos[:hi] - self.p_rest[:hi]
+        self._drift[0] = 0.0
 
     # -- tears ---------------------------------------------------------------------------------------------
 
@@ -317,7 +321,6 @@ class SoftBody:
             self._grow_vertices(m.vertex_capacity)
         if len(record.vertex_ids):
             self.ref[record.vertex_ids] = 0
-            self._grid_pos[record.vertex_ids] = record.vertex_pos
         if 2 * self.p_high > len(self.p_rest):
             self._alloc_particles(4 * self.p_high)
         if self._widest >= self.vm_part.shape[1] - 1:
@@ -328,7 +331,8 @@ class SoftBody:
             old_count, m.vertex_count, record.vertex_ids, record.face_vert, record.face_bary, root_corners,
             removed_corners, np.asarray(plane, np.float64), lip_slots, lip_dirs, float(eps), self.rest_v,
             m.vertex_pos, self.ref, self.vm_part, self.vm_n, self.vm_raw, self.vm_w, self.p_rest, self.p_pos,
-            self.p_vel, self.p_count, self.p_alive, self.p_high, self._affected, self._lipside, self._touched,
+            self.p_vel, self.p_mark, self.p_count, self.p_alive, self.p_high, self._affected, self._lipside,
+            self._touched,
             self._info)
         assert high >= 0, "particle capacity was ensured above"
         self.p_high = high

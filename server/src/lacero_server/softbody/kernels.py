@@ -95,20 +95,21 @@ def _set_weights(vm_raw, vm_w, vm_n, v):
 
 
 @njit(cache=True, nogil=True)
-def _new_particle(p, q, p_alive, p_vel, affected, disp):
-    """Slot q becomes a new particle split from p: same velocity and displacement."""
+def _new_particle(p, q, p_alive, p_vel, p_mark, affected, disp):
+    """Slot q becomes a new particle split from p: same velocity, displacement and grid mark."""
     p_alive[q] = True
     affected[q] = True
     for a in range(3):
         p_vel[q, a] = p_vel[p, a]
+        p_mark[q, a] = p_mark[p, a]
         disp[q, a] = disp[p, a]
     return q
 
 
 @njit(cache=True, nogil=True)
 def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, removed_corners, plane, lip_slots,
-                lip_dirs, eps, rest_v, pos_v, ref, vm_part, vm_n, vm_raw, vm_w, p_rest, p_pos, p_vel, p_count,
-                p_alive, p_high, affected, lipside, touched, info):
+                lip_dirs, eps, rest_v, pos_v, ref, vm_part, vm_n, vm_raw, vm_w, p_rest, p_pos, p_vel, p_mark,
+                p_count, p_alive, p_high, affected, lipside, touched, info):
     """Update the particle map for one applied tear step (see SoftBody.after_tear for the rules).
 
     ``affected`` (bool per particle slot) is all False on entry; on return it flags every particle whose
@@ -139,13 +140,9 @@ def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, r
                 continue
             done[v - old_count] = True
             nc = 0
-            for a in range(3):
-                rest_v[v, a] = 0.0
             for j in range(3):
                 b = face_bary[i, c, j]
                 u = root_corners[i, j]
-                for a in range(3):
-                    rest_v[v, a] += b * rest_v[u, a]
                 if b <= 1e-12:
                     continue
                 for k in range(vm_n[u]):
@@ -178,6 +175,14 @@ def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, r
                 cand_w[best] = cand_w[nc]
             vm_n[v] = m
             _set_weights(vm_raw, vm_w, vm_n, v)
+            # its rest position: where it is now less its particles' blended displacement (the same as the
+            # barycentric blend of its parents' rest positions, and exactly its position when at rest)
+            for a in range(3):
+                acc = 0.0
+                for k in range(m):
+                    p = vm_part[v, k]
+                    acc += vm_w[v, k] * (p_pos[p, a] - p_rest[p, a])
+                rest_v[v, a] = pos_v[v, a] - acc
     # 3. the particles around the torn faces; vertices no live face references any more leave their particles
     for i in range(removed_corners.shape[0]):
         for c in range(3):
@@ -236,7 +241,7 @@ def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, r
         minority[p] = -1 if nminus[p] <= nplus[p] else 1
         real[p] = 4 * min(nplus[p], nminus[p]) >= nplus[p] + nminus[p]
         if real[p]:
-            split_to[p] = _new_particle(p, high, p_alive, p_vel, affected, disp)
+            split_to[p] = _new_particle(p, high, p_alive, p_vel, p_mark, affected, disp)
             high += 1
     # 6. move members over, recount and re-centre every affected particle
     rest_sum = np.zeros((2 * nparticles, 3))
@@ -275,7 +280,7 @@ def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, r
             # it would be left with no particle: keep the strongest as a new particle of its own side
             p = vm_part[v, best]
             if split_to[p] < 0:
-                split_to[p] = _new_particle(p, high, p_alive, p_vel, affected, disp)
+                split_to[p] = _new_particle(p, high, p_alive, p_vel, p_mark, affected, disp)
                 high += 1
             vm_part[v, best] = split_to[p]
             drop[best] = False
@@ -324,8 +329,12 @@ def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, r
 
 @njit(cache=True, nogil=True)
 def physics_step(dt, stiffness, damping, coupling, iterations, p_rest, p_pos, p_vel, p_alive, p_kin, p_target,
-                 pairs, pair_len, spheres, nvert, rest_v, vm_part, vm_n, vm_w, ref, out_pos, scratch):
+                 pairs, pair_len, spheres, nvert, rest_v, vm_part, vm_n, vm_w, ref, out_pos, scratch, p_mark, drift):
     """Advance the particles by ``dt`` and blend the vertices; returns the largest particle speed.
+
+    ``drift[0]`` becomes the largest distance any particle's displacement has moved from ``p_mark`` (its
+    displacement when the tear engine's grid was last rebuilt), if that is larger than it was: a bound on how
+    far any vertex has moved since, because a vertex's displacement is a convex blend of its particles'.
 
     Per particle: implicit Euler of the spring to its rest position (stiffness k, damping c):
     v' = (v - dt k (x - r)) / (1 + dt c + dt^2 k), predicted x* = x + dt v' (kinematic particles, those a
@@ -355,9 +364,17 @@ def physics_step(dt, stiffness, damping, coupling, iterations, p_rest, p_pos, p_
     ncand = 0
     cand = np.empty(0, np.int64)
     if spheres.shape[0] > 0:
+        lo = np.empty(3)
+        hi = np.empty(3)
+        for a in range(3):
+            lo[a] = np.min(spheres[:, a] - 2.0 * spheres[:, 3])
+            hi[a] = np.max(spheres[:, a] + 2.0 * spheres[:, 3])
         mark = np.zeros(nvert, np.bool_)
         for v in range(nvert):
             if ref[v] <= 0 or vm_n[v] == 0:
+                continue
+            if (out_pos[v, 0] < lo[0] or out_pos[v, 0] > hi[0] or out_pos[v, 1] < lo[1] or out_pos[v, 1] > hi[1]
+                    or out_pos[v, 2] < lo[2] or out_pos[v, 2] > hi[2]):
                 continue
             for s in range(spheres.shape[0]):
                 dx = out_pos[v, 0] - spheres[s, 0]
@@ -443,41 +460,38 @@ def physics_step(dt, stiffness, damping, coupling, iterations, p_rest, p_pos, p_
             s2 += v * v
         if s2 > vmax2:
             vmax2 = s2
-    blend(nvert, rest_v, vm_part, vm_n, vm_w, ref, p_pos, p_rest, out_pos)
+    m2 = drift[0] * drift[0]
+    for p in range(npart):
+        if not p_alive[p]:
+            continue
+        dx = p_pos[p, 0] - p_rest[p, 0] - p_mark[p, 0]
+        dy = p_pos[p, 1] - p_rest[p, 1] - p_mark[p, 1]
+        dz = p_pos[p, 2] - p_rest[p, 2] - p_mark[p, 2]
+        if dx * dx + dy * dy + dz * dz > m2:
+            m2 = dx * dx + dy * dy + dz * dz
+    drift[0] = np.sqrt(m2)
+    blend(nvert, rest_v, vm_part, vm_n, vm_w, p_pos, p_rest, out_pos)
     return np.sqrt(vmax2)
 
 
 @njit(cache=True, nogil=True)
-def blend(nvert, rest_v, vm_part, vm_n, vm_w, ref, p_pos, p_rest, out_pos):
-    """Every drawn vertex at its rest position plus the weight-blended displacement of its particles."""
+def blend(nvert, rest_v, vm_part, vm_n, vm_w, p_pos, p_rest, out_pos):
+    """Every drawn vertex at its rest position plus the weight-blended displacement of its particles (a vertex
+    no face draws has left its particles, so ``vm_n`` is 0 for it and it keeps its position)."""
+    disp = p_pos - p_rest
     for v in range(nvert):
-        if ref[v] <= 0 or vm_n[v] == 0:
+        k = vm_n[v]
+        if k == 0:
             continue
         x0 = rest_v[v, 0]
         x1 = rest_v[v, 1]
         x2 = rest_v[v, 2]
-        for k in range(vm_n[v]):
-            p = vm_part[v, k]
-            w = vm_w[v, k]
-            x0 += w * (p_pos[p, 0] - p_rest[p, 0])
-            x1 += w * (p_pos[p, 1] - p_rest[p, 1])
-            x2 += w * (p_pos[p, 2] - p_rest[p, 2])
+        for j in range(k):
+            p = vm_part[v, j]
+            w = vm_w[v, j]
+            x0 += w * disp[p, 0]
+            x1 += w * disp[p, 1]
+            x2 += w * disp[p, 2]
         out_pos[v, 0] = x0
         out_pos[v, 1] = x1
         out_pos[v, 2] = x2
-
-
-@njit(cache=True, nogil=True)
-def max_motion(nvert, pos, since, ref):
-    """Largest distance a drawn vertex moved from ``since``."""
-    m2 = 0.0
-    for v in range(nvert):
-        if ref[v] <= 0:
-            continue
-        dx = pos[v, 0] - since[v, 0]
-        dy = pos[v, 1] - since[v, 1]
-        dz = pos[v, 2] - since[v, 2]
-        d2 = dx * dx + dy * dy + dz * dz
-        if d2 > m2:
-            m2 = d2
-    return np.sqrt(m2)
