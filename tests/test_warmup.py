@@ -4,28 +4,43 @@ from __future__ import annotations
 
 from lacero_protocol.gesture import load
 from lacero_protocol.messages import Pose
-from lacero_server.service import digest
+from lacero_server.service import digest, frames
 from lacero_server.service.server import default_tissue
 from lacero_server.service.session import Session, SessionLimits
+from lacero_server.softbody import kernels as soft_kernels
+from lacero_server.softbody import particles
 from lacero_server.tear import blade, grid, kernels
 from lacero_server.tear.warmup import warm_up
 from lacero_sim import gestures
 
 ENTRY_POINTS = (digest.term_sum, kernels.plan_step, grid.grid_insert, grid.grid_query,
-                blade.pieces_kernel)
+                blade.pieces_kernel, particles.decompose_kernel, particles.weights_kernel,
+                soft_kernels.update_pairs, soft_kernels.tear_update, soft_kernels.physics_step, soft_kernels.blend,
+                frames.moved_vertices)
 
 
 def test_a_session_after_warm_up_compiles_nothing_new():
     warm_up()
     before = {f.__name__: len(f.signatures) for f in ENTRY_POINTS}
-    gesture = load(gestures.path("curved"))
-    for width in (0.0, 0.002):
+    for name, width in (("curved", 0.0), ("curved", 0.002), ("tear_and_grab", 0.0), ("probe", 0.0)):
+        gesture = load(gestures.path(name))
         s = Session(f"w{width}", default_tissue, width, 0.02, lambda b: None, SessionLimits())
         try:
             for i, x in enumerate(gesture.samples):
-                s.handle_pose(Pose("c", i, 0.0, x.tool, x.p, x.q, x.active))
-            s.snapshot()
-            s.reset("c")
+                pose = Pose("c", i, 0.0, x.tool, x.p, x.q, x.active, gesture.tool.radius or 0.0)
+                s.submit(lambda pose=pose: s.handle_pose(pose))
+                s.submit(s._tick)  # a physics step after every pose, frames included
+            s.submit(lambda: s.place_collider("ball", (0.0, 0.0, 0.005), 0.01))
+            for _ in range(20):
+                s.submit(s._tick)
+            s.submit(lambda: s.set_physics("c", d=s.physics.d) if not s.torn else None)
+            s.submit(s.snapshot)
+            s.submit(lambda: s.reset("c"))
+            finished = []
+            s.submit(lambda: finished.append(True))
+            s.stop()
+            s.join_worker(30.0)
+            assert finished, "the session's worker did not get through the gesture"
         finally:
             s.stop()
     assert {f.__name__: len(f.signatures) for f in ENTRY_POINTS} == before

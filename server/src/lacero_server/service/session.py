@@ -280,12 +280,13 @@ class Session:
             tip, end = blade_segment(p_mesh, q_mesh, self.blades.get(pose.client, self.blade_length))
             result = self.engine.step(BladeSample(tip, end, True), key=pose.client)
             record = result.record
-            if not record.is_empty:
-                self.torn = True
-                self.soft.after_tear(record, result.root_corners, result.removed_corners, result.plane,
-                                     result.lip_slots, result.lip_dirs, self.engine.tol.plane)
             err = None
         self._publish_delta(record, pose)
+        if record is not None and not record.is_empty:
+            # after the delta is out (it does not depend on the particles), before the next physics step
+            self.torn = True
+            self.soft.after_tear(record, result.root_corners, result.removed_corners, result.plane,
+                                 result.lip_slots, result.lip_dirs, self.engine.tol.plane)
         return err
 
     def _tool_pose(self, pose: Pose, p_mesh: np.ndarray) -> None:

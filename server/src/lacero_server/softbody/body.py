@@ -102,7 +102,9 @@ class SoftBody:
         self._rebuild_pairs()
         self._lipside = np.zeros(cap, np.int8)
         self._touched = np.empty(cap, np.int64)
-        self._info = np.zeros(2, np.int64)
+        self._vstamp = np.zeros(cap, np.int64)
+        self._info = np.zeros(4, np.int64)
+        self._build_lists(2 * int(dec.count.max(initial=1)) + 16)
         self._widest = int(dec.vm_n.max(initial=0))
         self.grabs: dict[object, _Grab] = {}
         self._drift = np.zeros(1)  # largest vertex motion since mark_grid()
@@ -123,9 +125,26 @@ class SoftBody:
                 new[: len(prev)] = prev
             setattr(self, name, new)
         self._scratch = np.zeros((cap, 4))
+        if hasattr(self, "_plist"):
+            rows = np.zeros((cap, self._plist.shape[1]), np.int32)
+            rows[: len(self._plist)] = self._plist
+            lens = np.zeros(cap, np.int64)
+            lens[: len(self._plen)] = self._plen
+            self._plist, self._plen = rows, lens
+
+    def _build_lists(self, width: int) -> None:
+        """Every particle's member list (rows of ``_plist``), ``width`` wide."""
+        while True:
+            self._plist = np.zeros((len(self.p_rest), width), np.int32)
+            self._plen = np.zeros(len(self.p_rest), np.int64)
+            longest = kernels.member_lists(self.vm_part, self.vm_n, self.mesh.vertex_count, self._plist, self._plen)
+            if longest >= 0:
+                self._info[3] = longest
+                return
+            width *= 2
 
     def _grow_vertices(self, cap: int) -> None:
-        for name in ("rest_v", "vm_part", "vm_n", "vm_raw", "vm_w", "ref", "_lipside", "_touched"):
+        for name in ("rest_v", "vm_part", "vm_n", "vm_raw", "vm_w", "ref", "_lipside", "_touched", "_vstamp"):
             old = getattr(self, name)
             if len(old) >= cap:
                 continue
@@ -325,15 +344,14 @@ class SoftBody:
             self._alloc_particles(4 * self.p_high)
         if self._widest >= self.vm_part.shape[1] - 1:
             self._grow_columns()
-        if len(self._touched) < len(self.rest_v):
-            self._touched = np.empty(len(self.rest_v), np.int64)
+        if self._info[3] + len(record.vertex_ids) + 1 > self._plist.shape[1]:
+            self._build_lists(2 * self._plist.shape[1])
         high = kernels.tear_update(
             old_count, m.vertex_count, record.vertex_ids, record.face_vert, record.face_bary, root_corners,
             removed_corners, np.asarray(plane, np.float64), lip_slots, lip_dirs, float(eps), self.rest_v,
             m.vertex_pos, self.ref, self.vm_part, self.vm_n, self.vm_raw, self.vm_w, self.p_rest, self.p_pos,
             self.p_vel, self.p_mark, self.p_count, self.p_alive, self.p_high, self._affected, self._lipside,
-            self._touched,
-            self._info)
+            self._touched, self._plist, self._plen, self._vstamp, self._info)
         assert high >= 0, "particle capacity was ensured above"
         self.p_high = high
         self._widest = max(self._widest, int(self._info[1]))

@@ -95,6 +95,24 @@ def _set_weights(vm_raw, vm_w, vm_n, v):
 
 
 @njit(cache=True, nogil=True)
+def member_lists(vm_part, vm_n, nvert, plist, plen):
+    """Every particle's member list from the vertex-major table. Returns the longest, or -1 if a row of
+    ``plist`` is too short (lists then incomplete)."""
+    plen[:] = 0
+    longest = 0
+    for v in range(nvert):
+        for k in range(vm_n[v]):
+            p = vm_part[v, k]
+            if plen[p] >= plist.shape[1]:
+                return -1
+            plist[p, plen[p]] = v
+            plen[p] += 1
+            if plen[p] > longest:
+                longest = plen[p]
+    return longest
+
+
+@njit(cache=True, nogil=True)
 def _new_particle(p, q, p_alive, p_vel, p_mark, affected, disp):
     """Slot q becomes a new particle split from p: same velocity, displacement and grid mark."""
     p_alive[q] = True
@@ -109,14 +127,18 @@ def _new_particle(p, q, p_alive, p_vel, p_mark, affected, disp):
 @njit(cache=True, nogil=True)
 def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, removed_corners, plane, lip_slots,
                 lip_dirs, eps, rest_v, pos_v, ref, vm_part, vm_n, vm_raw, vm_w, p_rest, p_pos, p_vel, p_mark,
-                p_count, p_alive, p_high, affected, lipside, touched, info):
+                p_count, p_alive, p_high, affected, lipside, touched, plist, plen, vstamp, info):
     """Update the particle map for one applied tear step (see SoftBody.after_tear for the rules).
 
     ``affected`` (bool per particle slot) is all False on entry; on return it flags every particle whose
     membership changed, including the new ones (the caller rebuilds their coupling, then clears it).
     ``lipside`` (int8 per vertex slot) is all 0 on entry and on return. ``touched`` (one int64 per vertex
     slot) receives the vertices that belong to an affected particle; ``info`` gets their count and the most
-    particles any of them now has. Returns the new particle high-water mark, or -1 if the particle
+    particles any of them now has (``info[0]``, ``info[1]``), uses ``info[2]`` as the running stamp of
+    ``vstamp`` (one int64 per vertex slot), and gets the longest member list (``info[3]``). ``plist``/``plen``
+    are every particle's member list (rows of ``plist``, one per particle slot): the update walks only the
+    lists of affected particles, so its cost follows the torn region, and rewrites them. The caller keeps
+    ``plist`` wider than the longest list plus the record's new vertices. Returns the new particle high-water mark, or -1 if the particle
     arrays have too few slots (nothing changed then)."""
     ncol = vm_part.shape[1]
     # capacity first, so a failure changes nothing: a split takes at most one new slot per particle
@@ -169,6 +191,8 @@ def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, r
                 vm_raw[v, m] = cand_w[best]
                 affected[cand_p[best]] = True
                 p_count[cand_p[best]] += 1
+                plist[cand_p[best], plen[cand_p[best]]] = v  # rewritten below with the other lists
+                plen[cand_p[best]] += 1
                 m += 1
                 nc -= 1
                 cand_p[best] = cand_p[nc]
@@ -205,22 +229,31 @@ def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, r
     nparticles = p_high
     nplus = np.zeros(nparticles, np.int64)
     nminus = np.zeros(nparticles, np.int64)
-    # the one pass over every vertex: the members of affected particles, with their sides
+    # the members of affected particles (from their lists), each once, with their sides
+    stamp = info[2] + 1
+    info[2] = stamp
     ntouched = 0
-    for v in range(nvert):
-        sv = 2
-        for k in range(vm_n[v]):
-            p = vm_part[v, k]
-            if not affected[p]:
+    for q in range(nparticles):
+        if not affected[q]:
+            continue
+        for j in range(plen[q]):
+            v = plist[q, j]
+            if vstamp[v] == stamp:
                 continue
-            if sv == 2:
-                sv = _side(v, pos_v, plane, lipside, eps)
-                touched[ntouched] = v
-                ntouched += 1
-            if sv > 0:
-                nplus[p] += 1
-            elif sv < 0:
-                nminus[p] += 1
+            vstamp[v] = stamp
+            if vm_n[v] == 0:
+                continue  # no face draws it any more
+            sv = _side(v, pos_v, plane, lipside, eps)
+            touched[ntouched] = v
+            ntouched += 1
+            for k in range(vm_n[v]):
+                p = vm_part[v, k]
+                if not affected[p]:
+                    continue
+                if sv > 0:
+                    nplus[p] += 1
+                elif sv < 0:
+                    nminus[p] += 1
     # 5. a particle with members on both sides keeps its larger side. If the smaller side is a real part of
     # it (a quarter or more), that side becomes a new particle, so the particle splits in two as in the seed;
     # members on the cut plane itself (a slit's closed ends, where the sides still join) stay in both. If it
@@ -316,6 +349,22 @@ def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, r
         for a in range(3):
             p_rest[p, a] = rest_sum[p, a] / cnt[p]
             p_pos[p, a] = p_rest[p, a] + disp[p, a]
+    # the member lists of every affected particle, afresh
+    for p in range(high):
+        if affected[p]:
+            plen[p] = 0
+    longest = 0
+    for t in range(ntouched):
+        v = touched[t]
+        for k in range(vm_n[v]):
+            p = vm_part[v, k]
+            if affected[p]:
+                plist[p, plen[p]] = v
+                plen[p] += 1
+                if plen[p] > longest:
+                    longest = plen[p]
+    if longest > info[3]:
+        info[3] = longest
     for i in range(lip_slots.shape[0]):
         lipside[lip_slots[i]] = 0
     info[0] = ntouched

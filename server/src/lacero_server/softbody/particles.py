@@ -72,9 +72,9 @@ def decompose_kernel(pos, use, d, vm_part, vm_n, seeds, centroid, count):
             b = _cell_hash(ci[v, 0], ci[v, 1], ci[v, 2], mask)
             order[fill[b]] = v
             fill[b] += 1
-    stamp = np.full(n, -1, np.int64)
     bstamp = np.full(nb, -1, np.int64)
     d2 = d * d
+    h = d / 2.0
     p = 0
     for s in range(n):
         if not use[s] or vm_n[s] > 0:
@@ -85,21 +85,26 @@ def decompose_kernel(pos, use, d, vm_part, vm_n, seeds, centroid, count):
         cx = cy = cz = 0.0
         m = 0
         for di in range(-2, 3):
+            # distance from the seed to the nearest point of this column of cells, per axis
+            ex = max(0.0, (ci[s, 0] + di) * h - pos[s, 0], pos[s, 0] - (ci[s, 0] + di + 1) * h)
             for dj in range(-2, 3):
+                ey = max(0.0, (ci[s, 1] + dj) * h - pos[s, 1], pos[s, 1] - (ci[s, 1] + dj + 1) * h)
+                if ex * ex + ey * ey > d2:
+                    continue
                 for dk in range(-2, 3):
+                    ez = max(0.0, (ci[s, 2] + dk) * h - pos[s, 2], pos[s, 2] - (ci[s, 2] + dk + 1) * h)
+                    if ex * ex + ey * ey + ez * ez > d2:
+                        continue  # the ball does not reach this cell
                     b = _cell_hash(ci[s, 0] + di, ci[s, 1] + dj, ci[s, 2] + dk, mask)
-                    if bstamp[b] == p:  # two neighbour cells hashed to one bucket: visit it once
+                    if bstamp[b] == p:  # two cells hashed to one bucket: visit it once (so each vertex once)
                         continue
                     bstamp[b] = p
                     for e in range(start[b], start[b + 1]):
                         u = order[e]
-                        if stamp[u] == p:
-                            continue
                         dx = pos[u, 0] - pos[s, 0]
                         dy = pos[u, 1] - pos[s, 1]
                         dz = pos[u, 2] - pos[s, 2]
                         if dx * dx + dy * dy + dz * dz <= d2:
-                            stamp[u] = p
                             k = vm_n[u]
                             if k >= ncol:
                                 return -1
@@ -187,8 +192,8 @@ def decompose(pos: np.ndarray, use: np.ndarray, d: float, columns: int = INITIAL
         if np_ >= 0:
             break
         columns *= 2
-    vm_raw = np.zeros((n, columns))
-    vm_w = np.zeros((n, columns))
+    vm_raw = np.empty((n, columns))  # only columns [0, vm_n) are ever read
+    vm_w = np.empty((n, columns))
     weights_kernel(pos, vm_part, vm_n, centroid, float(d), vm_raw, vm_w)
     return Decomposition(float(d), vm_part, vm_n, vm_raw, vm_w, seeds[:np_].copy(), centroid[:np_].copy(),
                          count[:np_].copy())
