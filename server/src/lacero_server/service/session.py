@@ -285,8 +285,7 @@ class Session:
         if record is not None and not record.is_empty:
             # after the delta is out (it does not depend on the particles), before the next physics step
             self.torn = True
-            self.soft.after_tear(record, result.root_corners, result.removed_corners, result.plane,
-                                 result.lip_slots, result.lip_dirs, self.engine.tol.plane)
+            self.soft.after_tear(result, self.engine.tol.plane)
         return err
 
     def _tool_pose(self, pose: Pose, p_mesh: np.ndarray) -> None:

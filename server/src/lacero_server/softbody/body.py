@@ -15,14 +15,19 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from lacero_protocol.change import ChangeRecord
-
 from ..mesh.tissue import TissueMesh
+from ..tear.engine import StepResult
 from . import kernels
 from .particles import decompose, referenced_vertices
 
 #: the default particle range as a fraction of the tissue's largest extent (0.1 on the paper's 0.75 bunny)
 DEFAULT_RANGE_FRACTION = 0.1 / 0.75
+#: how many recent steps of a stroke a tear step's sides are decided against
+HISTORY_STEPS = 4
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
 @dataclass(frozen=True)
@@ -48,10 +53,13 @@ class PhysicsParams:
         for name, lo, hi in (("stiffness", 0.0, 1e6), ("damping", 0.0, 1e4), ("coupling", 0.0, 1.0),
                              ("rate", 10.0, 1000.0)):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and lo <= v <= hi):
+            if not (_is_number(v) and math.isfinite(v) and lo <= v <= hi):
                 raise ValueError(f"{name} must be a number in [{lo:g}, {hi:g}], got {v!r}")
-        if self.d is not None and not (math.isfinite(self.d) and self.d > 0):
+        if self.d is not None and not (_is_number(self.d) and math.isfinite(self.d) and self.d > 0):
             raise ValueError(f"d must be a number > 0, got {self.d!r}")
+        if not (isinstance(self.iterations, int) and not isinstance(self.iterations, bool)
+                and 1 <= self.iterations <= 64):
+            raise ValueError(f"iterations must be a whole number in [1, 64], got {self.iterations!r}")
         return self
 
     def as_dict(self) -> dict:
@@ -100,7 +108,9 @@ class SoftBody:
         self.p_alive[:np_] = True
         self.npairs = 0
         self._rebuild_pairs()
-        self._lipside = np.zeros(cap, np.int8)
+        self.lip_dir = np.zeros((cap, 3))  # every lip vertex's fan direction, and its stroke (-1: not a lip)
+        self.lip_stroke = np.full(cap, -1, np.int64)
+        self._history: dict[int, np.ndarray] = {}  # stroke -> its recent steps (rows of HISTORY_COLUMNS)
         self._touched = np.empty(cap, np.int64)
         self._vstamp = np.zeros(cap, np.int64)
         self._info = np.zeros(4, np.int64)
@@ -144,11 +154,12 @@ class SoftBody:
             width *= 2
 
     def _grow_vertices(self, cap: int) -> None:
-        for name in ("rest_v", "vm_part", "vm_n", "vm_raw", "vm_w", "ref", "_lipside", "_touched", "_vstamp"):
+        for name in ("rest_v", "vm_part", "vm_n", "vm_raw", "vm_w", "ref", "lip_dir", "lip_stroke", "_touched",
+                     "_vstamp"):
             old = getattr(self, name)
             if len(old) >= cap:
                 continue
-            new = np.zeros((cap,) + old.shape[1:], old.dtype)
+            new = np.full((cap,) + old.shape[1:], -1 if name == "lip_stroke" else 0, old.dtype)
             new[: len(old)] = old
             setattr(self, name, new)
 
@@ -222,7 +233,10 @@ class SoftBody:
     # -- parameters ----------------------------------------------------------------------------------------
 
     def set_params(self, **changes) -> PhysicsParams:
-        """Change parameters (stiffness, damping, coupling, rate; d only before the first tear)."""
+        """Change stiffness, damping, coupling or rate (ValueError, nothing changed, for a bad value). The
+        particle range d is fixed at decomposition: a new d needs a new SoftBody."""
+        if "d" in changes and changes["d"] != self.params.d:
+            raise ValueError("d is fixed when the tissue is decomposed; build a new SoftBody for another d")
         new = replace(self.params, **changes).checked()
         self.params = new
         return new
@@ -324,17 +338,43 @@ class SoftBody:
 
     # -- tears ---------------------------------------------------------------------------------------------
 
-    def after_tear(self, record: ChangeRecord, root_corners: np.ndarray, removed_corners: np.ndarray,
-                   plane: np.ndarray, lip_slots: np.ndarray, lip_dirs: np.ndarray, eps: float) -> None:
-        """Update the particle map for one applied tear step.
+    def cut_history(self, step: StepResult) -> np.ndarray:
+        """The rows of the cut history a tear step is classified against: the last HISTORY_STEPS steps of its
+        stroke, this one last (rows of kernels.HISTORY_COLUMNS: plane, blade midpoints, blade direction)."""
+        n, d = step.plane[:3], step.plane[3]
+        row = np.empty(kernels.HISTORY_COLUMNS)
+        row[:3], row[3] = n, d
+        if step.quad is not None:
+            tip0, end0, end1, tip1 = step.quad
+            blade = end0 - tip0
+            row[4:7], row[7:10] = 0.5 * (tip0 + end0), 0.5 * (tip1 + end1)
+            row[10:13] = blade / max(float(np.linalg.norm(blade)), 1e-300)
+        else:
+            row[4:13] = 0.0
+        past = self._history.get(step.stroke)
+        rows = row[None] if past is None or step.quad is None else np.vstack([past, row[None]])
+        return rows[-HISTORY_STEPS:]
+
+    def after_tear(self, step: StepResult, eps: float) -> None:
+        """Update the particle map for one applied tear step (a :class:`StepResult` of the tear engine).
 
         New vertices join the particles of the vertices they were made from (the root face's corners, with the
-        record's barycentric weights), rest positions interpolated likewise. Every particle around the torn
-        faces whose members lie on both sides of the cut (the step's swept plane ``plane`` = n, d; a lip vertex
-        by the side of its fan, ``lip_dirs``) splits into one particle per side; members on the plane itself
-        (a slit's closed ends) stay in both. A vertex no live face references leaves its particles, and a
+        record's barycentric weights); a new vertex's rest position is where it is less its particles' blended
+        displacement, the same as that blend of its parents' rest positions. Every particle around the torn
+        faces with members on both sides of the cut then keeps its larger side: a smaller side of a quarter or
+        more becomes a new particle (it splits in two, as in the seed), a smaller fringe leaves it (a member
+        left with no particle takes a new one); members on the cut plane itself (a slit's closed ends) stay
+        in both. The side of a member: the stroke's recent step whose blade passed nearest it gives the cut;
+        a lip vertex of the stroke is on the side its fan faces, any other on the side of that step's plane
+        (within ``eps`` of it: on the plane). A vertex no live face references leaves its particles, and a
         particle left with no vertices retires. Coupling pairs of the changed particles are rebuilt."""
+        record = step.record
         m = self.mesh
+        hist = self.cut_history(step)
+        if step.quad is not None:
+            self._history[step.stroke] = hist
+            if len(self._history) > 64:  # strokes long over: forget the oldest
+                self._history.pop(next(iter(self._history)))
         old_count = int(record.vertex_ids.min()) if len(record.vertex_ids) else m.vertex_count
         if m.vertex_capacity > len(self.rest_v):
             self._grow_vertices(m.vertex_capacity)
@@ -347,11 +387,11 @@ class SoftBody:
         if self._info[3] + len(record.vertex_ids) + 1 > self._plist.shape[1]:
             self._build_lists(2 * self._plist.shape[1])
         high = kernels.tear_update(
-            old_count, m.vertex_count, record.vertex_ids, record.face_vert, record.face_bary, root_corners,
-            removed_corners, np.asarray(plane, np.float64), lip_slots, lip_dirs, float(eps), self.rest_v,
+            old_count, m.vertex_count, record.vertex_ids, record.face_vert, record.face_bary, step.root_corners,
+            step.removed_corners, hist, step.stroke, step.lip_slots, step.lip_dirs, float(eps), self.rest_v,
             m.vertex_pos, self.ref, self.vm_part, self.vm_n, self.vm_raw, self.vm_w, self.p_rest, self.p_pos,
-            self.p_vel, self.p_mark, self.p_count, self.p_alive, self.p_high, self._affected, self._lipside,
-            self._touched, self._plist, self._plen, self._vstamp, self._info)
+            self.p_vel, self.p_mark, self.p_count, self.p_alive, self.p_high, self._affected, self.lip_dir,
+            self.lip_stroke, self._touched, self._plist, self._plen, self._vstamp, self._info)
         assert high >= 0, "particle capacity was ensured above"
         self.p_high = high
         self._widest = max(self._widest, int(self._info[1]))

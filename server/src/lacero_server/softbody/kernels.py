@@ -73,11 +73,45 @@ def update_pairs(pairs, pair_len, npairs, only, vm_part, vm_n, verts, p_rest):
 # The particle map after a tear step.
 
 
+#: columns of a cut-history row: plane n (3), d, blade midpoint before (3) and after (3), blade direction (3)
+HISTORY_COLUMNS = 13
+
+
 @njit(cache=True, nogil=True)
-def _side(v, pos_v, plane, lipside, eps):
-    if lipside[v] != 0:
-        return lipside[v]
-    s = plane[0] * pos_v[v, 0] + plane[1] * pos_v[v, 1] + plane[2] * pos_v[v, 2] - plane[3]
+def nearest_step(x0, x1, x2, hist):
+    """The row of ``hist`` (the stroke's recent steps, the current one last) whose blade path passes nearest
+    to the point: distance to the segment between the blade's midpoints, measured across the blade."""
+    best = hist.shape[0] - 1
+    best_d2 = 1e300
+    for j in range(hist.shape[0]):
+        bx, by, bz = hist[j, 10], hist[j, 11], hist[j, 12]
+        ux, uy, uz = x0 - hist[j, 4], x1 - hist[j, 5], x2 - hist[j, 6]
+        wx, wy, wz = hist[j, 7] - hist[j, 4], hist[j, 8] - hist[j, 5], hist[j, 9] - hist[j, 6]
+        ub = ux * bx + uy * by + uz * bz
+        wb = wx * bx + wy * by + wz * bz
+        ux, uy, uz = ux - ub * bx, uy - ub * by, uz - ub * bz
+        wx, wy, wz = wx - wb * bx, wy - wb * by, wz - wb * bz
+        ww = wx * wx + wy * wy + wz * wz
+        t = (ux * wx + uy * wy + uz * wz) / ww if ww > 0 else 0.0
+        t = min(1.0, max(0.0, t))
+        dx, dy, dz = ux - t * wx, uy - t * wy, uz - t * wz
+        d2 = dx * dx + dy * dy + dz * dz
+        if d2 <= best_d2:  # ties go to the later step
+            best_d2 = d2
+            best = j
+    return best
+
+
+@njit(cache=True, nogil=True)
+def _side(v, pos_v, hist, lip_dir, lip_stroke, stroke, eps):
+    """The side of this stroke's cut vertex v is on: +1, -1, or 0 on the cut plane itself. The cut near v is
+    the stroke's step whose blade passed nearest; a lip vertex of this stroke is on the side its fan faces,
+    any other by the sign of its distance to that step's plane."""
+    j = nearest_step(pos_v[v, 0], pos_v[v, 1], pos_v[v, 2], hist)
+    if lip_stroke[v] == stroke:
+        s = lip_dir[v, 0] * hist[j, 0] + lip_dir[v, 1] * hist[j, 1] + lip_dir[v, 2] * hist[j, 2]
+        return 1 if s >= 0 else -1
+    s = hist[j, 0] * pos_v[v, 0] + hist[j, 1] * pos_v[v, 1] + hist[j, 2] * pos_v[v, 2] - hist[j, 3]
     if s > eps:
         return 1
     if s < -eps:
@@ -125,14 +159,16 @@ def _new_particle(p, q, p_alive, p_vel, p_mark, affected, disp):
 
 
 @njit(cache=True, nogil=True)
-def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, removed_corners, plane, lip_slots,
-                lip_dirs, eps, rest_v, pos_v, ref, vm_part, vm_n, vm_raw, vm_w, p_rest, p_pos, p_vel, p_mark,
-                p_count, p_alive, p_high, affected, lipside, touched, plist, plen, vstamp, info):
+def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, removed_corners, hist, stroke,
+                lip_slots, lip_dirs, eps, rest_v, pos_v, ref, vm_part, vm_n, vm_raw, vm_w, p_rest, p_pos, p_vel,
+                p_mark, p_count, p_alive, p_high, affected, lip_dir, lip_stroke, touched, plist, plen, vstamp, info):
     """Update the particle map for one applied tear step (see SoftBody.after_tear for the rules).
 
     ``affected`` (bool per particle slot) is all False on entry; on return it flags every particle whose
     membership changed, including the new ones (the caller rebuilds their coupling, then clears it).
-    ``lipside`` (int8 per vertex slot) is all 0 on entry and on return. ``touched`` (one int64 per vertex
+    ``hist`` holds the stroke's recent steps (rows of HISTORY_COLUMNS, this step last); ``lip_dir`` and
+    ``lip_stroke`` (per vertex slot) remember every lip vertex's fan direction and stroke, and this step's lips
+    are written into them. ``touched`` (one int64 per vertex
     slot) receives the vertices that belong to an affected particle; ``info`` gets their count and the most
     particles any of them now has (``info[0]``, ``info[1]``), uses ``info[2]`` as the running stamp of
     ``vstamp`` (one int64 per vertex slot), and gets the longest member list (``info[3]``). ``plist``/``plen``
@@ -224,8 +260,10 @@ def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, r
                 affected[vm_part[u, k]] = True
     # 4. which side of the cut each member of an affected particle is on; particles with members on both
     for i in range(lip_slots.shape[0]):
-        s = lip_dirs[i, 0] * plane[0] + lip_dirs[i, 1] * plane[1] + lip_dirs[i, 2] * plane[2]
-        lipside[lip_slots[i]] = 1 if s >= 0 else -1
+        v = lip_slots[i]
+        lip_stroke[v] = stroke
+        for a in range(3):
+            lip_dir[v, a] = lip_dirs[i, a]
     nparticles = p_high
     nplus = np.zeros(nparticles, np.int64)
     nminus = np.zeros(nparticles, np.int64)
@@ -233,6 +271,7 @@ def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, r
     stamp = info[2] + 1
     info[2] = stamp
     ntouched = 0
+    tside = np.empty(touched.shape[0], np.int8)
     for q in range(nparticles):
         if not affected[q]:
             continue
@@ -243,8 +282,9 @@ def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, r
             vstamp[v] = stamp
             if vm_n[v] == 0:
                 continue  # no face draws it any more
-            sv = _side(v, pos_v, plane, lipside, eps)
+            sv = _side(v, pos_v, hist, lip_dir, lip_stroke, stroke, eps)
             touched[ntouched] = v
+            tside[ntouched] = sv
             ntouched += 1
             for k in range(vm_n[v]):
                 p = vm_part[v, k]
@@ -284,7 +324,7 @@ def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, r
     for t in range(ntouched):
         v = touched[t]
         k0 = vm_n[v]
-        sv = 2
+        sv = tside[t]
         changed = False
         ndrop = 0
         best = -1
@@ -293,8 +333,6 @@ def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, r
             p = vm_part[v, k]
             if not affected[p] or p >= nparticles or minority[p] == 0:
                 continue
-            if sv == 2:
-                sv = _side(v, pos_v, plane, lipside, eps)
             if real[p]:
                 if sv == minority[p]:
                     vm_part[v, k] = split_to[p]
@@ -365,8 +403,6 @@ def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, r
                     longest = plen[p]
     if longest > info[3]:
         info[3] = longest
-    for i in range(lip_slots.shape[0]):
-        lipside[lip_slots[i]] = 0
     info[0] = ntouched
     info[1] = widest  # among the touched vertices: the only ones whose membership can have grown
     return high

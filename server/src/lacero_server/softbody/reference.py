@@ -106,13 +106,24 @@ def physics_step_reference(dt, stiffness, damping, coupling, iterations, p_rest,
     return x, v, {vert: vertex_at(vert, x) for vert in weights}
 
 
-def _renamed(weights: dict, old, new) -> dict:
-    """``weights`` with the key ``old`` renamed ``new``, in the same place of the order."""
-    return {(new if k == old else k): x for k, x in weights.items()}
+def nearest_step_reference(x, history) -> int:
+    """The row of ``history`` (plane n, d, blade midpoints before and after, blade direction) whose blade path
+    passes nearest to x, measured across the blade; ties go to the later row."""
+    best, best_d = len(history) - 1, np.inf
+    for j, row in enumerate(history):
+        m0, m1, b = row[4:7], row[7:10], row[10:13]
+        u = (x - m0) - np.dot(x - m0, b) * b
+        w = (m1 - m0) - np.dot(m1 - m0, b) * b
+        t = float(np.clip(np.dot(u, w) / np.dot(w, w), 0.0, 1.0)) if np.dot(w, w) > 0 else 0.0
+        dist = float(np.linalg.norm(u - t * w))
+        if dist <= best_d:
+            best, best_d = j, dist
+    return best
 
 
 def tear_update_reference(state: dict, old_count: int, face_vert, face_bary, root_corners, removed_corners,
-                          plane, lip_slots, lip_dirs, eps: float, pos_v) -> dict:
+                          plane, lip_slots, lip_dirs, eps: float, pos_v, history=None,
+                          stroke_lips: dict | None = None) -> dict:
     """The particle map after one applied tear step, following the rules of SoftBody.after_tear plainly.
 
     ``state`` (not changed) is the map before the step, as plain containers:
@@ -124,7 +135,9 @@ def tear_update_reference(state: dict, old_count: int, face_vert, face_bary, roo
 
     The step is given as the tear engine reports it (record face corners and barycentric coordinates, the
     corners of each written face's root and of each removed face, the swept plane (n, d), the lips and their
-    directions) and ``pos_v`` {vertex: xyz} (the positions the tear was made at). Returns the state after the
+    directions) and ``pos_v`` {vertex: xyz} (the positions the tear was made at). ``history`` is the stroke's
+    recent steps as SoftBody.cut_history gives them (this one last; None: this step alone) and
+    ``stroke_lips`` {vertex: fan direction} the lips of the stroke's earlier steps. Returns the state after the
     step, with ``p_rest`` {particle: rest centroid} of every live particle and ``retired`` (the particles
     that lost their last vertex) added.
     """
@@ -141,6 +154,10 @@ def tear_update_reference(state: dict, old_count: int, face_vert, face_bary, roo
 
     def particles_of(vs):
         return {p for v in vs for p in raw.get(int(v), {})}
+
+    def _renamed(weights: dict, old, new) -> dict:
+        """``weights`` with the key ``old`` renamed ``new``, in the same place of the order."""
+        return {(new if k == old else k): x for k, x in weights.items()}
 
     # live references: the removed faces no longer count, the written ones do
     for u in np.asarray(removed_corners).ravel():
@@ -185,15 +202,20 @@ def tear_update_reference(state: dict, old_count: int, face_vert, face_bary, roo
             raw[u], w[u] = {}, {}
             changed.add(u)
 
-    # the side of the cut every vertex is on: a lip vertex by its fan's direction, others by the plane
-    lipside = {}
+    # the side of the cut every vertex is on: the cut near it is the stroke's step whose blade passed nearest;
+    # a lip vertex of the stroke (this step's lips, or the earlier steps') by its fan's direction, others by
+    # that step's plane
+    if history is None:
+        history = np.concatenate([n_vec, [offset], np.zeros(9)])[None]
+    lips = dict(stroke_lips or {})
     for v, direction in zip(np.asarray(lip_slots), np.asarray(lip_dirs)):
-        lipside[int(v)] = 1 if float(np.dot(direction, n_vec)) >= 0 else -1
+        lips[int(v)] = np.asarray(direction, np.float64)
 
     def side(v):
-        if v in lipside:
-            return lipside[v]
-        s = float(np.dot(n_vec, pos_v[v])) - offset
+        row = history[nearest_step_reference(np.asarray(pos_v[v], np.float64), history)]
+        if v in lips:
+            return 1 if float(np.dot(lips[v], row[:3])) >= 0 else -1
+        s = float(np.dot(row[:3], pos_v[v])) - float(row[3])
         return 1 if s > eps else (-1 if s < -eps else 0)
 
     members = {p: set() for p in affected}

@@ -51,7 +51,9 @@ class StepResult:
 
     ``root_corners`` and ``removed_corners`` are the corners (before the change) of each written face's root
     and of each removed face; ``plane`` (n, d) is the swept surface's plane; ``lip_slots``/``lip_dirs`` are
-    the vertices of a width-0 cut's lips with the direction away from the other lip."""
+    the vertices of a width-0 cut's lips with the direction away from the other lip; ``quad`` is the swept
+    quad (tip0, end0, end1, tip1, the second blade projected on the plane) and ``stroke`` the number of the
+    stroke the step belongs to."""
 
     record: ChangeRecord
     defects: int
@@ -60,6 +62,8 @@ class StepResult:
     plane: np.ndarray | None = None
     lip_slots: np.ndarray = field(default_factory=lambda: _NO_LIPS[0])
     lip_dirs: np.ndarray = field(default_factory=lambda: _NO_LIPS[1])
+    quad: np.ndarray | None = None
+    stroke: int = -1
 
 
 class TearEngine:
@@ -140,7 +144,7 @@ class TearEngine:
         stroke.box_end = pieces.box_end
         u0 = stroke.length
         stroke.length += float(np.linalg.norm(pieces.motion))
-        return self._tear(pieces, prev, u0, stroke.index)
+        return self._tear(pieces, prev, sample, u0, stroke.index)
 
     # -- internals -------------------------------------------------------------------------------------------
 
@@ -153,7 +157,8 @@ class TearEngine:
                 return self._cand[:n]
             self._cand = np.empty(2 * len(self._cand), np.int32)
 
-    def _tear(self, pieces: StepPieces, prev: BladeSample, u0: float, stroke: int) -> StepResult:
+    def _tear(self, pieces: StepPieces, prev: BladeSample, sample: BladeSample, u0: float,
+              stroke: int) -> StepResult:
         m = self.mesh
         cand = self._query(pieces)
         if len(cand) == 0:
@@ -213,8 +218,12 @@ class TearEngine:
                 self._lips.append((lip_slots, lip_dirs, stroke, (0.5 * (prev.tip + prev.end),
                                                                  pieces.motion.copy(), u0)))
         n = pieces.normal
-        plane = np.array([n[0], n[1], n[2], float(n @ prev.tip)])
-        return StepResult(record, defects, root_corners, removed_corners, plane, lip_slots, lip_dirs)
+        d = float(n @ prev.tip)
+        plane = np.array([n[0], n[1], n[2], d])
+        quad = np.array([prev.tip, prev.end, sample.end - (n @ sample.end - d) * n,
+                         sample.tip - (n @ sample.tip - d) * n])
+        return StepResult(record, defects, root_corners, removed_corners, plane, lip_slots, lip_dirs, quad,
+                          stroke)
 
     def rebuild_grid(self) -> None:
         """Re-enter every face at its current position (after the tissue moved) and reset the slack."""

@@ -29,8 +29,7 @@ def warm_up() -> float:
             tip = np.array([x, 0.001 * x, -0.003])
             r = engine.step(BladeSample(tip, tip + np.array([0.0, 0.0, 0.01]), True))
             if not r.record.is_empty:
-                soft.after_tear(r.record, r.root_corners, r.removed_corners, r.plane, r.lip_slots, r.lip_dirs,
-                                engine.tol.plane)
+                soft.after_tear(r, engine.tol.plane)
                 frames.wrote(r.record.vertex_ids, r.record.vertex_pos.astype(np.float32))
         engine.open(0.0005)
         soft.grab("warm-up", pos[0], 0.01)
