@@ -474,17 +474,17 @@ def frames_case(src) -> dict:
         if out is None:
             log.append((phase, 0, 0, 0, 0, ms_since(t0)))
             return
-        ids, q, exact_ids, exact_pos, change = out
+        ids, mask, q, exact_ids, exact_pos, change = out
         state["digest"] = dg.add(state["digest"], change)
         seq = state["seq"]
-        frame = Frame(SESSION_ID, seq + 1, seq, mesh.version, soft.time, enc.origin, enc.step, ids, q, exact_ids,
-                      exact_pos, state["digest"])
+        frame = Frame(SESSION_ID, seq + 1, seq, mesh.version, soft.time, enc.origin, enc.step, ids, mask, q,
+                      exact_ids, exact_pos, state["digest"])
         size_b = len(frame.encode())
         cost = ms_since(t0)
         state["seq"] = seq + 1
-        all_ids = np.concatenate([ids, exact_ids])
-        f32 = Frame(SESSION_ID, seq + 1, seq, mesh.version, soft.time, enc.origin, enc.step, empty_u4, empty_q,
-                    all_ids, enc.sent32[all_ids] if len(all_ids) else empty_f, state["digest"])
+        all_ids = np.concatenate([frame.slots(), exact_ids])
+        f32 = Frame(SESSION_ID, seq + 1, seq, mesh.version, soft.time, enc.origin, enc.step, empty_u4, b"",
+                    empty_q, all_ids, enc.sent32[all_ids] if len(all_ids) else empty_f, state["digest"])
         log.append((phase, size_b, len(f32.encode()), len(all_ids), len(exact_ids), cost))
 
     spheres = np.zeros((0, 4))

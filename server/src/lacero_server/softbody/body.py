@@ -22,6 +22,9 @@ from .particles import decompose, referenced_vertices
 
 #: the default particle range as a fraction of the tissue's largest extent (0.1 on the paper's 0.75 bunny)
 DEFAULT_RANGE_FRACTION = 0.1 / 0.75
+_NO_HOLD_V = np.zeros(0, np.int64)
+_NO_HOLD_AT = np.zeros((0, 3))
+_NO_SPHERES = np.zeros((0, 4))
 #: how many recent steps of a stroke a tear step's sides are decided against
 HISTORY_STEPS = 4
 
@@ -110,7 +113,7 @@ class SoftBody:
         self._rebuild_pairs()
         self.lip_dir = np.zeros((cap, 3))  # every lip vertex's fan direction, and its stroke (-1: not a lip)
         self.lip_stroke = np.full(cap, -1, np.int64)
-        self._history: dict[int, np.ndarray] = {}  # stroke -> its recent steps (rows of HISTORY_COLUMNS)
+        self._history: dict[int, tuple] = {}  # stroke -> (its recent steps, rows in use)
         self._touched = np.empty(cap, np.int64)
         self._vstamp = np.zeros(cap, np.int64)
         self._info = np.zeros(4, np.int64)
@@ -273,17 +276,19 @@ class SoftBody:
     def release_all(self) -> None:
         self.grabs.clear()
 
-    def _hold(self, tools: dict) -> None:
-        """Make the particles of every held vertex kinematic, moving it to its tool (plus the grab offset)."""
-        self.p_kin[: self.p_high] = False
+    def _holds(self, tools: dict) -> tuple[np.ndarray, np.ndarray]:
+        """The held vertices and where each must go (its tool plus the grab offset), for the physics step."""
+        if not self.grabs:
+            return _NO_HOLD_V, _NO_HOLD_AT
+        v, at = [], []
         for key, g in self.grabs.items():
             tool = tools.get(key)
-            if tool is None or self.vm_n[g.vertex] == 0:
-                continue
-            delta = tool + g.offset - self.mesh.vertex_pos[g.vertex]
-            parts = self.vm_part[g.vertex, : self.vm_n[g.vertex]]
-            self.p_target[parts] = self.p_pos[parts] + delta
-            self.p_kin[parts] = True
+            if tool is not None and self.vm_n[g.vertex] > 0:
+                v.append(g.vertex)
+                at.append(tool + g.offset)
+        if not v:
+            return _NO_HOLD_V, _NO_HOLD_AT
+        return np.array(v, np.int64), np.array(at, np.float64).reshape(-1, 3)
 
     # -- time ----------------------------------------------------------------------------------------------
 
@@ -293,18 +298,17 @@ class SoftBody:
         the mesh; returns the largest particle speed (m/s)."""
         if len(self.rest_v) < self.mesh.vertex_capacity:  # the mesh grew outside a tear (a reset)
             self._grow_vertices(self.mesh.vertex_capacity)
-        self._hold(tools or {})
-        if spheres is None:
-            spheres = np.zeros((0, 4))
+        hold_v, hold_at = self._holds(tools or {})
+        if spheres is None or not len(spheres):
+            spheres = _NO_SPHERES
+        elif spheres.dtype != np.float64 or not spheres.flags.c_contiguous:
+            spheres = np.ascontiguousarray(spheres, np.float64)
         p = self.params
-        n = self.mesh.vertex_count
-        hi = self.p_high
-        vmax = kernels.physics_step(float(dt), p.stiffness, p.damping, p.coupling, p.iterations,
-                                    self.p_rest[:hi], self.p_pos[:hi], self.p_vel[:hi], self.p_alive[:hi],
-                                    self.p_kin[:hi], self.p_target[:hi], self.pairs, self.pair_len,
-                                    np.ascontiguousarray(spheres, np.float64), n, self.rest_v, self.vm_part,
-                                    self.vm_n, self.vm_w, self.ref, self.mesh.vertex_pos, self._scratch,
-                                    self.p_mark[:hi], self._drift)
+        vmax = kernels.physics_step(float(dt), p.stiffness, p.damping, p.coupling, p.iterations, self.p_high,
+                                    self.p_rest, self.p_pos, self.p_vel, self.p_alive, self.p_kin, self.p_target,
+                                    hold_v, hold_at, self._pairs, self._pair_len, self.npairs, spheres,
+                                    self.mesh.vertex_count, self.rest_v, self.vm_part, self.vm_n, self.vm_w,
+                                    self.mesh.vertex_pos, self._scratch, self.p_mark, self._drift)
         self.time += dt
         return vmax
 
@@ -340,20 +344,17 @@ class SoftBody:
 
     def cut_history(self, step: StepResult) -> np.ndarray:
         """The rows of the cut history a tear step is classified against: the last HISTORY_STEPS steps of its
-        stroke, this one last (rows of kernels.HISTORY_COLUMNS: plane, blade midpoints, blade direction)."""
-        n, d = step.plane[:3], step.plane[3]
-        row = np.empty(kernels.HISTORY_COLUMNS)
-        row[:3], row[3] = n, d
-        if step.quad is not None:
-            tip0, end0, end1, tip1 = step.quad
-            blade = end0 - tip0
-            row[4:7], row[7:10] = 0.5 * (tip0 + end0), 0.5 * (tip1 + end1)
-            row[10:13] = blade / max(float(np.linalg.norm(blade)), 1e-300)
-        else:
-            row[4:13] = 0.0
-        past = self._history.get(step.stroke)
-        rows = row[None] if past is None or step.quad is None else np.vstack([past, row[None]])
-        return rows[-HISTORY_STEPS:]
+        stroke, this one last (rows of kernels.HISTORY_COLUMNS: plane, blade midpoints, blade direction).
+        Changes nothing (after_tear keeps the history)."""
+        buf, count = self._history.get(step.stroke, (None, 0))
+        buf = np.zeros((HISTORY_STEPS, kernels.HISTORY_COLUMNS)) if buf is None else buf.copy()
+        return buf[: self._push_history(buf, count, step)]
+
+    def _push_history(self, buf: np.ndarray, count: int, step: StepResult) -> int:
+        if step.quad is None:  # a step from elsewhere: its plane alone
+            buf[0, :4], buf[0, 4:] = step.plane, 0.0
+            return 1
+        return kernels.push_history(buf, count, step.plane, step.quad)
 
     def after_tear(self, step: StepResult, eps: float) -> None:
         """Update the particle map for one applied tear step (a :class:`StepResult` of the tear engine).
@@ -370,11 +371,15 @@ class SoftBody:
         particle left with no vertices retires. Coupling pairs of the changed particles are rebuilt."""
         record = step.record
         m = self.mesh
-        hist = self.cut_history(step)
-        if step.quad is not None:
-            self._history[step.stroke] = hist
-            if len(self._history) > 64:  # strokes long over: forget the oldest
+        entry = self._history.get(step.stroke)
+        if entry is None:
+            if len(self._history) >= 64:  # strokes long over: forget the oldest
                 self._history.pop(next(iter(self._history)))
+            entry = (np.zeros((HISTORY_STEPS, kernels.HISTORY_COLUMNS)), 0)
+        buf, count = entry
+        count = self._push_history(buf, count, step)
+        self._history[step.stroke] = (buf, count)
+        hist = buf[:count]
         old_count = int(record.vertex_ids.min()) if len(record.vertex_ids) else m.vertex_count
         if m.vertex_capacity > len(self.rest_v):
             self._grow_vertices(m.vertex_capacity)

@@ -78,6 +78,31 @@ HISTORY_COLUMNS = 13
 
 
 @njit(cache=True, nogil=True)
+def push_history(buf, count, plane, quad):
+    """Append a step (its plane n, d and swept quad tip0, end0, end1, tip1) to a stroke's history ``buf``
+    (rows of HISTORY_COLUMNS, the oldest dropped when full). Returns the number of rows in use."""
+    h = buf.shape[0]
+    if count == h:
+        for j in range(h - 1):
+            for c in range(HISTORY_COLUMNS):
+                buf[j, c] = buf[j + 1, c]
+        count = h - 1
+    row = buf[count]
+    bl = 0.0
+    for a in range(3):
+        row[a] = plane[a]
+        row[4 + a] = 0.5 * (quad[0, a] + quad[1, a])
+        row[7 + a] = 0.5 * (quad[3, a] + quad[2, a])
+        row[10 + a] = quad[1, a] - quad[0, a]
+        bl += row[10 + a] * row[10 + a]
+    row[3] = plane[3]
+    bl = np.sqrt(bl)
+    for a in range(3):
+        row[10 + a] = row[10 + a] / bl if bl > 0 else 0.0
+    return count + 1
+
+
+@njit(cache=True, nogil=True)
 def nearest_step(x0, x1, x2, hist):
     """The row of ``hist`` (the stroke's recent steps, the current one last) whose blade path passes nearest
     to the point: distance to the segment between the blade's midpoints, measured across the blade."""
@@ -413,24 +438,34 @@ def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, r
 
 
 @njit(cache=True, nogil=True)
-def physics_step(dt, stiffness, damping, coupling, iterations, p_rest, p_pos, p_vel, p_alive, p_kin, p_target,
-                 pairs, pair_len, spheres, nvert, rest_v, vm_part, vm_n, vm_w, ref, out_pos, scratch, p_mark, drift):
-    """Advance the particles by ``dt`` and blend the vertices; returns the largest particle speed.
+def physics_step(dt, stiffness, damping, coupling, iterations, npart, p_rest, p_pos, p_vel, p_alive, p_kin, p_target,
+                 hold_v, hold_at, pairs, pair_len, npairs, spheres, nvert, rest_v, vm_part, vm_n, vm_w, out_pos,
+                 scratch, p_mark, drift):
+    """Advance the particles ``[0, npart)`` by ``dt`` and blend the vertices; returns the largest particle speed.
+
+    Held vertices ``hold_v`` must reach ``hold_at``: their particles become kinematic (for this step) and move
+    by what the vertex still lacks, so it lands exactly there. Every other particle: implicit Euler of the
+    spring to its rest position (stiffness k, damping c), v' = (v - dt k (x - r)) / (1 + dt c + dt^2 k),
+    predicted x* = x + dt v'. Then ``iterations`` rounds of position-based projection: every coupling pair
+    (the first ``npairs`` rows) back toward its rest distance with strength ``coupling``, and vertices out of
+    every sphere (centre x, y, z, radius per row), each vertex's correction shared by its particles by blend
+    weight. The velocity becomes (x* - x) / dt. Every vertex slot referenced by a live face is then rest +
+    the weight-blended displacement of its particles.
 
     ``drift[0]`` becomes the largest distance any particle's displacement has moved from ``p_mark`` (its
     displacement when the tear engine's grid was last rebuilt), if that is larger than it was: a bound on how
     far any vertex has moved since, because a vertex's displacement is a convex blend of its particles'.
 
-    Per particle: implicit Euler of the spring to its rest position (stiffness k, damping c):
-    v' = (v - dt k (x - r)) / (1 + dt c + dt^2 k), predicted x* = x + dt v' (kinematic particles, those a
-    grabber holds, go to their target). Then ``iterations`` rounds of position-based projection: every
-    coupling pair back toward its rest distance with strength ``coupling``, and vertices out of every sphere
-    (centre x, y, z, radius per row), each vertex's correction shared by its particles by blend weight. The
-    velocity becomes (x* - x) / dt. Every vertex slot referenced by a live face is then rest + the
-    weight-blended displacement of its particles.
-
     ``scratch`` is float64 (particle capacity, 4)."""
-    npart = p_pos.shape[0]
+    for p in range(npart):
+        p_kin[p] = False
+    for g in range(hold_v.shape[0]):
+        v = hold_v[g]
+        for k in range(vm_n[v]):
+            p = vm_part[v, k]
+            p_kin[p] = True
+            for a in range(3):
+                p_target[p, a] = p_pos[p, a] + hold_at[g, a] - out_pos[v, a]
     pred = np.empty((npart, 3))
     denom = 1.0 + dt * damping + dt * dt * stiffness
     for p in range(npart):
@@ -456,7 +491,7 @@ def physics_step(dt, stiffness, damping, coupling, iterations, p_rest, p_pos, p_
             hi[a] = np.max(spheres[:, a] + 2.0 * spheres[:, 3])
         mark = np.zeros(nvert, np.bool_)
         for v in range(nvert):
-            if ref[v] <= 0 or vm_n[v] == 0:
+            if vm_n[v] == 0:
                 continue
             if (out_pos[v, 0] < lo[0] or out_pos[v, 0] > hi[0] or out_pos[v, 1] < lo[1] or out_pos[v, 1] > hi[1]
                     or out_pos[v, 2] < lo[2] or out_pos[v, 2] > hi[2]):
@@ -478,7 +513,7 @@ def physics_step(dt, stiffness, damping, coupling, iterations, p_rest, p_pos, p_
                 j += 1
     x = np.empty(3)
     for _ in range(iterations):
-        for c in range(pairs.shape[0]):
+        for c in range(npairs):
             a = pairs[c, 0]
             b = pairs[c, 1]
             wa = 0.0 if p_kin[a] else 1.0
@@ -555,11 +590,11 @@ def physics_step(dt, stiffness, damping, coupling, iterations, p_rest, p_pos, p_
         if dx * dx + dy * dy + dz * dz > m2:
             m2 = dx * dx + dy * dy + dz * dz
     drift[0] = np.sqrt(m2)
-    blend(nvert, rest_v, vm_part, vm_n, vm_w, p_pos, p_rest, out_pos)
+    blend(nvert, rest_v, vm_part, vm_n, vm_w, p_pos[:npart], p_rest[:npart], out_pos)
     return np.sqrt(vmax2)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=True)
 def blend(nvert, rest_v, vm_part, vm_n, vm_w, p_pos, p_rest, out_pos):
     """Every drawn vertex at its rest position plus the weight-blended displacement of its particles (a vertex
     no face draws has left its particles, so ``vm_n`` is 0 for it and it keeps its position)."""
