@@ -54,23 +54,26 @@ def decompose_kernel(pos, use, d, vm_part, vm_n, seeds, centroid, count):
         nb *= 2
     mask = nb - 1
     inv = 2.0 / d  # cells of d/2: a ball of radius d meets a 5 x 5 x 5 block of them
-    ci = np.empty((n, 3), np.int64)
+    vb = np.empty(n, np.int64)  # each vertex's bucket
     start = np.zeros(nb + 1, np.int64)
     for v in range(n):
         vm_n[v] = 0
         if not use[v]:
             continue
-        for a in range(3):
-            ci[v, a] = np.int64(np.floor(pos[v, a] * inv))
-        start[_cell_hash(ci[v, 0], ci[v, 1], ci[v, 2], mask) + 1] += 1
+        vb[v] = _cell_hash(np.int64(np.floor(pos[v, 0] * inv)), np.int64(np.floor(pos[v, 1] * inv)),
+                           np.int64(np.floor(pos[v, 2] * inv)), mask)
+        start[vb[v] + 1] += 1
     for b in range(nb):
         start[b + 1] += start[b]
     fill = start[:nb].copy()
     order = np.empty(start[nb], np.int64)
+    spos = np.empty((start[nb], 3))  # positions in bucket order, so a bucket's vertices are read in one sweep
     for v in range(n):
         if use[v]:
-            b = _cell_hash(ci[v, 0], ci[v, 1], ci[v, 2], mask)
+            b = vb[v]
             order[fill[b]] = v
+            for a in range(3):
+                spos[fill[b], a] = pos[v, a]
             fill[b] += 1
     bstamp = np.full(nb, -1, np.int64)
     d2 = d * d
@@ -82,37 +85,41 @@ def decompose_kernel(pos, use, d, vm_part, vm_n, seeds, centroid, count):
         if p >= seeds.shape[0]:
             return -2
         seeds[p] = s
+        sx, sy, sz = pos[s, 0], pos[s, 1], pos[s, 2]
+        c0 = np.int64(np.floor(sx * inv))
+        c1 = np.int64(np.floor(sy * inv))
+        c2 = np.int64(np.floor(sz * inv))
         cx = cy = cz = 0.0
         m = 0
         for di in range(-2, 3):
             # distance from the seed to the nearest point of this column of cells, per axis
-            ex = max(0.0, (ci[s, 0] + di) * h - pos[s, 0], pos[s, 0] - (ci[s, 0] + di + 1) * h)
+            ex = max(0.0, (c0 + di) * h - sx, sx - (c0 + di + 1) * h)
             for dj in range(-2, 3):
-                ey = max(0.0, (ci[s, 1] + dj) * h - pos[s, 1], pos[s, 1] - (ci[s, 1] + dj + 1) * h)
+                ey = max(0.0, (c1 + dj) * h - sy, sy - (c1 + dj + 1) * h)
                 if ex * ex + ey * ey > d2:
                     continue
                 for dk in range(-2, 3):
-                    ez = max(0.0, (ci[s, 2] + dk) * h - pos[s, 2], pos[s, 2] - (ci[s, 2] + dk + 1) * h)
+                    ez = max(0.0, (c2 + dk) * h - sz, sz - (c2 + dk + 1) * h)
                     if ex * ex + ey * ey + ez * ez > d2:
                         continue  # the ball does not reach this cell
-                    b = _cell_hash(ci[s, 0] + di, ci[s, 1] + dj, ci[s, 2] + dk, mask)
+                    b = _cell_hash(c0 + di, c1 + dj, c2 + dk, mask)
                     if bstamp[b] == p:  # two cells hashed to one bucket: visit it once (so each vertex once)
                         continue
                     bstamp[b] = p
                     for e in range(start[b], start[b + 1]):
-                        u = order[e]
-                        dx = pos[u, 0] - pos[s, 0]
-                        dy = pos[u, 1] - pos[s, 1]
-                        dz = pos[u, 2] - pos[s, 2]
+                        dx = spos[e, 0] - sx
+                        dy = spos[e, 1] - sy
+                        dz = spos[e, 2] - sz
                         if dx * dx + dy * dy + dz * dz <= d2:
+                            u = order[e]
                             k = vm_n[u]
                             if k >= ncol:
                                 return -1
                             vm_part[u, k] = p
                             vm_n[u] = k + 1
-                            cx += pos[u, 0]
-                            cy += pos[u, 1]
-                            cz += pos[u, 2]
+                            cx += spos[e, 0]
+                            cy += spos[e, 1]
+                            cz += spos[e, 2]
                             m += 1
         centroid[p, 0] = cx / m
         centroid[p, 1] = cy / m
