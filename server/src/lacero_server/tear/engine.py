@@ -218,10 +218,10 @@ class TearEngine:
                 self._lips.append((lip_slots, lip_dirs, stroke, (0.5 * (prev.tip + prev.end),
                                                                  pieces.motion.copy(), u0)))
         n = pieces.normal
-        d = float(n @ prev.tip)
-        plane = np.array([n[0], n[1], n[2], d])
-        quad = np.array([prev.tip, prev.end, sample.end - (n @ sample.end - d) * n,
-                         sample.tip - (n @ sample.tip - d) * n])
+        quad = np.array([prev.tip, prev.end, sample.end, sample.tip])
+        off = quad @ n
+        plane = np.append(n, off[0])
+        quad[2:] -= (off[2:, None] - off[0]) * n  # the second blade projected onto the plane
         return StepResult(record, defects, root_corners, removed_corners, plane, lip_slots, lip_dirs, quad,
                           stroke)
 
