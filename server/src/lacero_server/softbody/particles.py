@@ -50,12 +50,12 @@ def decompose_kernel(pos, use, d, vm_part, vm_n, seeds, centroid, count):
     ncol = vm_part.shape[1]
     # hashed grid: counting sort of the vertices by bucket
     nb = 1
-    while nb < 2 * n:
+    while nb < n:
         nb *= 2
     mask = nb - 1
     inv = 2.0 / d  # cells of d/2: a ball of radius d meets a 5 x 5 x 5 block of them
-    vb = np.empty(n, np.int64)  # each vertex's bucket
-    start = np.zeros(nb + 1, np.int64)
+    vb = np.empty(n, np.int32)  # each vertex's bucket
+    start = np.zeros(nb + 1, np.int32)
     for v in range(n):
         vm_n[v] = 0
         if not use[v]:
@@ -66,7 +66,7 @@ def decompose_kernel(pos, use, d, vm_part, vm_n, seeds, centroid, count):
     for b in range(nb):
         start[b + 1] += start[b]
     fill = start[:nb].copy()
-    order = np.empty(start[nb], np.int64)
+    order = np.empty(start[nb], np.int32)
     spos = np.empty((start[nb], 3))  # positions in bucket order, so a bucket's vertices are read in one sweep
     for v in range(n):
         if use[v]:
@@ -75,7 +75,7 @@ def decompose_kernel(pos, use, d, vm_part, vm_n, seeds, centroid, count):
             for a in range(3):
                 spos[fill[b], a] = pos[v, a]
             fill[b] += 1
-    bstamp = np.full(nb, -1, np.int64)
+    bstamp = np.full(nb, -1, np.int32)
     d2 = d * d
     h = d / 2.0
     p = 0
