@@ -286,3 +286,78 @@ def test_malformed_tool_controls_get_errors(tmp_path):
                     Control("hs", "remove_collider")):
             assert raw_error(z, key, msg.encode()).code == "bad_message"
         assert c.control("get_physics").colliders == 0
+
+
+# -- tearing a deformed tissue ---------------------------------------------------------------------------------
+
+
+def test_a_tear_finds_the_tissue_where_it_was_pulled_to(tmp_path):
+    """The tear engine's face grid was built at rest; a grab lifts the surface 2 cm. A blade at the lifted
+    surface must still find and cut it (the grid is searched with the drift as slack, and rebuilt when the
+    drift grows), and the cut then follows the tissue back to rest."""
+    from lacero_server.service.server import default_tissue
+    from lacero_server.service.session import Session, SessionLimits
+
+    sent = []
+    blade = 0.006  # a short blade, so the blade's search box is far from where the faces were entered
+    s = Session("lift", default_tissue, 0.0, blade, sent.append, SessionLimits())
+    s.stop()
+    s.join_worker()
+    top = np.array([0.0, 0.0, 0.0005])
+    s.handle_pose(tool_pose("g", 1, "grabber", top, radius=0.004))
+    for k in range(1, 61):
+        s.handle_pose(tool_pose("g", 1 + k, "grabber", top + [0, 0, 0.02 * min(k, 40) / 40], radius=0.004))
+        s._tick()
+    lifted = s.mesh.vertex_pos[: s.mesh.vertex_count]
+    assert lifted[:, 2].max() > 0.015  # far beyond the grid cells its faces were entered in at rest
+    # a short stroke right beside the held point, through the lifted surface (up there, not at z = 0)
+    faces_before = s.mesh.face_count
+    for i, x in enumerate(np.linspace(0.004, 0.012, 5)):
+        z = float(lifted[np.argmin(np.linalg.norm(lifted[:, :2] - [x, 0.0], axis=1)), 2])
+        s.handle_pose(pose("k", 100 + i, (x, 0.0003, z - 0.003)))
+    assert s.mesh.face_count > faces_before and s.torn
+    s.handle_pose(tool_pose("g", 200, "grabber", top, active=False))
+    for _ in range(400):
+        if not s.awake:
+            break
+        s._tick()
+    assert not s.awake
+    n = s.mesh.vertex_count
+    drawn = s.soft.ref[:n] > 0
+    np.testing.assert_array_equal(s.mesh.vertex_pos[:n][drawn], s.soft.rest_v[:n][drawn])
+    # the whole history, applied by a mirror, ends on the server's state
+    from lacero_protocol.messages import Snapshot, decode
+    first = Session("lift0", default_tissue, 0.0, blade, lambda b: None, SessionLimits())
+    first.stop()
+    mirror = Mirror(first.snapshot())
+    for data in sent:
+        assert mirror.apply(decode(data, max_bytes=1 << 30))
+    assert mirror.digest == s.digest and mirror.seq == s.seq
+    assert isinstance(s.snapshot(), Snapshot)
+
+
+def test_tear_while_the_tissue_is_held_over_zenoh(tmp_path):
+    """Mixed: a second client tears across a region the first is holding stretched; both mirrors follow."""
+    with running_server(tmp_path) as (srv, ep), client_session(ep) as z, lacero_client(z, "mix", "holder") as a, \
+            lacero_client(z, "mix", "surgeon") as b:
+        a.join(None, 0.0, BLADE, wait=10.0)
+        b.join(None, 0.0, BLADE, wait=10.0)
+        session = srv.sessions["mix"]
+        ra, rb = Replayer(a, Mirror(a.snapshot())), Replayer(b, Mirror(b.snapshot()))
+        hold = np.array([0.0, 0.015, 0.0005])
+        for k in range(45):
+            a.send_pose(tool_pose("holder", k + 1, "grabber", hold + [0.0, 0.0, 0.01 * min(k, 30) / 30],
+                                  radius=0.004))
+            time.sleep(1 / 90)
+        for i, x in enumerate(np.linspace(-0.03, 0.03, 31)):
+            b.send_pose(pose("surgeon", i + 1, (x, 0.0, -0.019)))
+            time.sleep(1 / 90)
+        b.send_pose(pose("surgeon", 40, (0.03, 0.0, 0.01), active=False))
+        a.send_pose(tool_pose("holder", 100, "grabber", hold, active=False))
+        at_rest(session, timeout=15)
+        follow(ra, session)
+        follow(rb, session)
+        assert session.torn and ra.stats.frames > 10 and rb.stats.deltas == 31
+        assert ra.stats.mismatches == rb.stats.mismatches == 0
+        assert_mirror_equals_server(ra.mirror, session)
+        assert_mirror_equals_server(rb.mirror, session)
