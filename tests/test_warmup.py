@@ -14,7 +14,7 @@ from lacero_server.tear.warmup import warm_up
 from lacero_sim import gestures
 
 ENTRY_POINTS = (digest.term_sum, kernels.plan_step, grid.grid_insert, grid.grid_query,
-                blade.pieces_kernel, particles.decompose_kernel, particles.weights_kernel,
+                blade.pieces_kernel, particles.decompose_kernel,
                 soft_kernels.update_pairs, soft_kernels.tear_update, soft_kernels.physics_step, soft_kernels.blend,
                 frames.moved_vertices)
 

@@ -12,7 +12,8 @@ motion) and how it changes (a tear adds vertices and moves memberships between p
   ``vm_w`` the same renormalised to sum to 1 (renormalised again whenever v's membership changes).
 
 The weight of vertex v in particle p is ``(1 - (r / 2d)^2)^2`` with r the distance from v to p's rest
-centroid: smooth, positive (a member is within 2d of the centroid), largest near the centre.
+centroid: smooth, positive (a member is within 2d of the centroid), largest near the centre. The
+decomposition computes these raw weights; ``Decomposition.vm_w`` renormalises them on first use.
 """
 
 from __future__ import annotations
@@ -40,11 +41,12 @@ def membership_weight(r, d):
 
 
 @njit(cache=True, nogil=True)
-def decompose_kernel(pos, use, d, vm_part, vm_n, seeds, centroid, count):
+def decompose_kernel(pos, use, d, vm_part, vm_n, vm_raw, seeds, centroid, count):
     """Greedy range-d clustering of the vertices ``pos[use]``.
 
-    Writes memberships into ``vm_part``/``vm_n`` (columns in particle order), seeds, centroids and member
-    counts. Returns the particle count, -1 if ``vm_part`` has too few columns, -2 if ``seeds`` is too short.
+    Writes memberships into ``vm_part``/``vm_n`` (columns in particle order) with their blend weights in
+    ``vm_raw``, seeds, centroids and member counts. Returns the particle count, -1 if ``vm_part`` has too few
+    columns, -2 if ``seeds`` is too short.
     """
     n = pos.shape[0]
     ncol = vm_part.shape[1]
@@ -126,24 +128,14 @@ def decompose_kernel(pos, use, d, vm_part, vm_n, seeds, centroid, count):
         centroid[p, 2] = cz / m
         count[p] = m
         p += 1
+    for v in range(n):
+        for k in range(vm_n[v]):
+            q = vm_part[v, k]
+            dx = pos[v, 0] - centroid[q, 0]
+            dy = pos[v, 1] - centroid[q, 1]
+            dz = pos[v, 2] - centroid[q, 2]
+            vm_raw[v, k] = membership_weight(np.sqrt(dx * dx + dy * dy + dz * dz), d)
     return p
-
-
-@njit(cache=True, nogil=True)
-def weights_kernel(pos, vm_part, vm_n, centroid, d, vm_raw, vm_w):
-    """Blend weights of every membership from the distance to the particle's centroid, renormalised."""
-    for v in range(pos.shape[0]):
-        total = 0.0
-        for k in range(vm_n[v]):
-            p = vm_part[v, k]
-            dx = pos[v, 0] - centroid[p, 0]
-            dy = pos[v, 1] - centroid[p, 1]
-            dz = pos[v, 2] - centroid[p, 2]
-            w = membership_weight(np.sqrt(dx * dx + dy * dy + dz * dz), d)
-            vm_raw[v, k] = w
-            total += w
-        for k in range(vm_n[v]):
-            vm_w[v, k] = vm_raw[v, k] / total
 
 
 def referenced_vertices(face_vert: np.ndarray, face_alive: np.ndarray, vertex_count: int) -> np.ndarray:
@@ -156,10 +148,21 @@ def referenced_vertices(face_vert: np.ndarray, face_alive: np.ndarray, vertex_co
 class Decomposition:
     """The result of :func:`decompose`: vertex-major memberships plus per-particle seeds, centroids, counts."""
 
-    def __init__(self, d, vm_part, vm_n, vm_raw, vm_w, seeds, centroid, count):
+    def __init__(self, d, vm_part, vm_n, vm_raw, seeds, centroid, count):
         self.d = d
-        self.vm_part, self.vm_n, self.vm_raw, self.vm_w = vm_part, vm_n, vm_raw, vm_w
+        self.vm_part, self.vm_n, self.vm_raw = vm_part, vm_n, vm_raw
         self.seeds, self.centroid, self.count = seeds, centroid, count
+        self._vm_w = None
+
+    @property
+    def vm_w(self) -> np.ndarray:
+        """The weights renormalised to sum to 1 per vertex (columns [0, vm_n) of each row)."""
+        if self._vm_w is None:
+            cols = np.arange(self.vm_raw.shape[1])
+            raw = np.where(cols < self.vm_n[:, None], self.vm_raw, 0.0)
+            total = raw.sum(axis=1, keepdims=True)
+            self._vm_w = np.divide(raw, total, out=np.zeros_like(raw), where=total > 0)
+        return self._vm_w
 
     @property
     def particle_count(self) -> int:
@@ -191,16 +194,13 @@ def decompose(pos: np.ndarray, use: np.ndarray, d: float, columns: int = INITIAL
     max_particles = max(16, int(use.sum()))
     while True:
         vm_part = np.empty((n, columns), np.int32)
-        vm_n = np.zeros(n, np.int32)
+        vm_n = np.empty(n, np.int32)
+        vm_raw = np.empty((n, columns))  # only columns [0, vm_n) are ever read
         seeds = np.empty(max_particles, np.int64)
         centroid = np.empty((max_particles, 3))
         count = np.empty(max_particles, np.int64)
-        np_ = decompose_kernel(pos, use, float(d), vm_part, vm_n, seeds, centroid, count)
+        np_ = decompose_kernel(pos, use, float(d), vm_part, vm_n, vm_raw, seeds, centroid, count)
         if np_ >= 0:
             break
         columns *= 2
-    vm_raw = np.empty((n, columns))  # only columns [0, vm_n) are ever read
-    vm_w = np.empty((n, columns))
-    weights_kernel(pos, vm_part, vm_n, centroid, float(d), vm_raw, vm_w)
-    return Decomposition(float(d), vm_part, vm_n, vm_raw, vm_w, seeds[:np_].copy(), centroid[:np_].copy(),
-                         count[:np_].copy())
+    return Decomposition(float(d), vm_part, vm_n, vm_raw, seeds[:np_], centroid[:np_], count[:np_])
