@@ -134,6 +134,11 @@ def test_mirror_refuses_a_frame_that_does_not_fit_and_changes_nothing():
                        "exact_ids": np.array([1], np.uint32)})
     with pytest.raises(M.ProtocolError):
         mirror.apply(twice)
+    other_version = M.Frame(**{**frame.__dict__, "prev": 0, "seq": 1, "version": 5,
+                               "exact_ids": np.zeros(0, np.uint32), "exact_pos": np.zeros((0, 3), np.float32)})
+    with pytest.raises(M.ProtocolError) as err:
+        mirror.apply(other_version)
+    assert err.value.code == "bad_delta"
     assert mirror.digest == before[0] and np.array_equal(mirror.positions, before[1])
 
 

@@ -119,11 +119,17 @@ def run_replay(args) -> tuple[int, dict | None]:
 
 def print_report(report: dict) -> None:
     lat = report["latency_ms"]
-    print(f"replayed {report['poses']} poses ({report['active_poses']} scalpel poses active) on session "
-          f"{report['session']}: {report['deltas']} deltas and {report['frames']} frames "
-          f"(mean {report['frame_bytes']['mean']} B) applied, latency p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms, "
-          f"max {lat['max']:.2f} ms; {report['bytes_up']} B up, {report['bytes_down']} B down; "
-          f"{report['mismatches']} digest mismatches, {report['missing']} missing, {report['resyncs']} resyncs")
+    latency = (f"latency p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms, max {lat['max']:.2f} ms"
+               if report["deltas"] else "no scalpel pose, so no pose-to-delta latency")
+    frames = (f"{report['frames']} frames (mean {report['frame_bytes']['mean']} B, largest "
+              f"{report['frame_bytes']['max']} B)" if report["frames"] else "no frames")
+    rest = {True: "; the tissue came to rest", False: "; the tissue was still moving when the replay stopped",
+            None: ""}[report["came_to_rest"]]
+    print(f"replayed {report['poses']} poses ({report['active_poses']} active scalpel poses, "
+          f"{report['tool_poses']} active grabber or probe poses) on session {report['session']}: "
+          f"{report['deltas']} deltas and {frames} applied; {latency}; {report['bytes_up']} B up, "
+          f"{report['bytes_down']} B down; {report['mismatches']} digest mismatches, {report['missing']} missing, "
+          f"{report['resyncs']} resyncs{rest}")
 
 
 def cmd_replay(args) -> int:
@@ -151,7 +157,7 @@ def cmd_demo(args) -> int:
     args.out_dir.mkdir(parents=True, exist_ok=True)
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     print(f"starting lacero-server on {endpoint} (peer to peer, loopback, no router); its first start ever "
-          "compiles the tear kernels, about 20 s, later starts take about 1 s ...", flush=True)
+          "compiles the tear and soft-body kernels, about a minute, later starts take about 1.5 s ...", flush=True)
     log_path = args.out_dir / "demo_server.log"
     t0 = time.perf_counter()
     with open(log_path, "w") as log_file:
@@ -194,12 +200,15 @@ def cmd_demo(args) -> int:
         f"  traffic   {report['bytes_up']} bytes up, {report['bytes_down']} bytes down "
         f"(snapshot included)",
         f"  soft body a second headset replays 'grab': it pinches the tissue 1 cm beside the incision, lifts it "
-        f"1.5 cm, lets go;",
-        f"            {soft['frames']} frames of moved vertices (16-bit positions, mean {soft['frame_bytes']['mean']} B, "
-        f"max {soft['frame_bytes']['max']} B) at 90 Hz, {soft['mismatches']} digest mismatches; "
+        f"1.5 cm while pulling it 1 cm sideways, lets go;",
+        f"            {soft['frames']} frames of moved vertices at 90 Hz (16-bit positions, mean "
+        f"{soft['frame_bytes']['mean']} B; the largest, {soft['frame_bytes']['max']} B, is the last: float32 "
+        f"positions of the resting shape), {soft['mismatches']} digest mismatches;",
+        f"            "
         + ("it sprang back and came to rest exactly where it was (same digest as before the grab)"
            if soft["digest"] == report["digest"] else "it has NOT come back to its torn rest shape"),
-        f"  result    mirror has {soft['faces']} faces, {soft['vertices']} vertex slots, digest {soft['digest']}",
+        f"  result    mirror has {soft['faces']} faces and {soft['vertices']} vertex slots (the tissue's vertices "
+        f"and those the incision made), digest {soft['digest']}",
         f"  wrote     {soft['out']} (open it in any mesh viewer), {args.out_dir / 'demo_report.json'}, "
         f"{log_path}",
         f"  done in {time.perf_counter() - t0:.1f} s; the server has stopped",

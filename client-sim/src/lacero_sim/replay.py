@@ -86,7 +86,10 @@ class Replayer:
             self._resync()
             if delta.seq <= self.mirror.seq or delta.prev != self.mirror.seq:
                 return
-        ok = self.mirror.apply(delta)
+        try:
+            ok = self.mirror.apply(delta)
+        except ProtocolError:  # it does not fit this mirror (nothing was changed): the mirror is wrong
+            ok = False
         now = time.perf_counter()
         if isinstance(delta, Frame):
             self.stats.frames += 1
@@ -147,6 +150,7 @@ def replay(client: LaceroClient, gesture: Gesture, mirror: Mirror, speed: float 
     moves = r.stats.frames > 0 or any(s.tool != "scalpel" for s in gesture.samples)
     while moves and time.perf_counter() - r.last_update < quiet and time.perf_counter() < deadline:
         r.drain(block_until=min(deadline, time.perf_counter() + 0.05))
+    came_to_rest = (time.perf_counter() - r.last_update >= quiet) if moves else None
     r.drain()
     st = r.stats
     recovered = len(r.covered())
@@ -156,11 +160,13 @@ def replay(client: LaceroClient, gesture: Gesture, mirror: Mirror, speed: float 
         "session": client.session_id,
         "client": client.client_id,
         "poses": len(gesture.samples),
-        "active_poses": len(r.sent),
+        "active_poses": len(r.sent),  # active scalpel poses: each is answered by one delta
+        "tool_poses": sum(1 for s in gesture.samples if s.active and s.tool != "scalpel"),
         "deltas": st.deltas,
         "frames": st.frames,
         "frame_bytes": {"mean": round(sum(st.frame_bytes) / len(st.frame_bytes)) if st.frame_bytes else 0,
                         "max": max(st.frame_bytes) if st.frame_bytes else 0},
+        "came_to_rest": came_to_rest,  # no update for `quiet` s after the gesture (None: nothing moved it)
         "latency_ms": {"p50": round(nearest_rank(lat, 50), 3), "p99": round(nearest_rank(lat, 99), 3),
                        "max": round(max(lat), 3) if lat else 0.0},
         "arrival_ms": {"p50": round(nearest_rank(st.arrival_ms, 50), 3),

@@ -121,6 +121,9 @@ class Mirror:
     def _apply_frame(self, frame: Frame) -> bool:
         if frame.prev != self.seq:
             raise ProtocolError(f"frame {frame.seq} follows {frame.prev}, the mirror is at {self.seq}", "gap")
+        if frame.version != self.version:
+            raise ProtocolError(f"frame {frame.seq} is at topology version {frame.version}, the mirror at "
+                                f"{self.version}", "bad_delta")
         slots = frame.slots()
         ids = np.concatenate([slots, frame.exact_ids]) if len(frame.exact_ids) else slots
         if len(ids) and ids.max() >= self.vertex_count:

@@ -199,6 +199,7 @@ def write_atomic(out: Path, data: bytes) -> None:
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
+        os.chmod(tmp, 0o644)  # an ordinary file, not mkstemp's private 0600
         os.replace(tmp, out)
     except BaseException:
         if os.path.exists(tmp):
