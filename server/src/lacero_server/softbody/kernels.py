@@ -132,8 +132,25 @@ def _side(v, pos_v, hist, lip_dir, lip_stroke, stroke, eps):
     """The side of this stroke's cut vertex v is on: +1, -1, or 0 on the cut plane itself. The cut near v is
     the stroke's step whose blade passed nearest; a lip vertex of this stroke is on the side its fan faces,
     any other by the sign of its distance to that step's plane."""
+    # every recent step's plane usually agrees on the side, and then no step needs to be picked
+    lip = lip_stroke[v] == stroke
+    side = 0
+    for j in range(hist.shape[0]):
+        if lip:
+            s = lip_dir[v, 0] * hist[j, 0] + lip_dir[v, 1] * hist[j, 1] + lip_dir[v, 2] * hist[j, 2]
+            sj = 1 if s >= 0 else -1
+        else:
+            s = hist[j, 0] * pos_v[v, 0] + hist[j, 1] * pos_v[v, 1] + hist[j, 2] * pos_v[v, 2] - hist[j, 3]
+            sj = 1 if s > eps else (-1 if s < -eps else 0)
+        if j == 0:
+            side = sj
+        elif sj != side:
+            side = 2
+            break
+    if side != 2:
+        return side
     j = nearest_step(pos_v[v, 0], pos_v[v, 1], pos_v[v, 2], hist)
-    if lip_stroke[v] == stroke:
+    if lip:
         s = lip_dir[v, 0] * hist[j, 0] + lip_dir[v, 1] * hist[j, 1] + lip_dir[v, 2] * hist[j, 2]
         return 1 if s >= 0 else -1
     s = hist[j, 0] * pos_v[v, 0] + hist[j, 1] * pos_v[v, 1] + hist[j, 2] * pos_v[v, 2] - hist[j, 3]
