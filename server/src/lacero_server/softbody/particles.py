@@ -55,7 +55,7 @@ def decompose_kernel(pos, use, d, vm_part, vm_n, vm_raw, seeds, centroid, count)
     while nb < n:
         nb *= 2
     mask = nb - 1
-    inv = 2.0 / d  # cells of d/2: a ball of radius d meets a 5 x 5 x 5 block of them
+    inv = 1.0 / d  # cells of d: a ball of radius d meets a 3 x 3 x 3 block of them
     vb = np.empty(n, np.int32)  # each vertex's bucket
     start = np.zeros(nb + 1, np.int32)
     for v in range(n):
@@ -79,7 +79,7 @@ def decompose_kernel(pos, use, d, vm_part, vm_n, vm_raw, seeds, centroid, count)
             fill[b] += 1
     bstamp = np.full(nb, -1, np.int32)
     d2 = d * d
-    h = d / 2.0
+    h = d
     p = 0
     for s in range(n):
         if not use[s] or vm_n[s] > 0:
@@ -93,14 +93,14 @@ def decompose_kernel(pos, use, d, vm_part, vm_n, vm_raw, seeds, centroid, count)
         c2 = np.int64(np.floor(sz * inv))
         cx = cy = cz = 0.0
         m = 0
-        for di in range(-2, 3):
+        for di in range(-1, 2):
             # distance from the seed to the nearest point of this column of cells, per axis
             ex = max(0.0, (c0 + di) * h - sx, sx - (c0 + di + 1) * h)
-            for dj in range(-2, 3):
+            for dj in range(-1, 2):
                 ey = max(0.0, (c1 + dj) * h - sy, sy - (c1 + dj + 1) * h)
                 if ex * ex + ey * ey > d2:
                     continue
-                for dk in range(-2, 3):
+                for dk in range(-1, 2):
                     ez = max(0.0, (c2 + dk) * h - sz, sz - (c2 + dk + 1) * h)
                     if ex * ex + ey * ey + ez * ez > d2:
                         continue  # the ball does not reach this cell
