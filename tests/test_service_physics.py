@@ -82,7 +82,8 @@ def test_tear_and_grab_gesture_mirror_equals_server(tmp_path):
         # at rest the final frame put every vertex back exactly where the tear left it (float32 of its rest)
         n = session.mesh.vertex_count
         ref = session.soft.ref[:n] > 0
-        np.testing.assert_array_equal(replayer.mirror.positions[:n][ref], session.soft.rest_v[:n][ref].astype(np.float32))
+        np.testing.assert_array_equal(replayer.mirror.positions[:n][ref],
+                                      session.soft.rest_v[:n][ref].astype(np.float32))
 
 
 def test_grabbed_lip_moves_and_the_other_lip_stays(tmp_path):

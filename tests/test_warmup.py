@@ -28,16 +28,16 @@ def test_a_session_after_warm_up_compiles_nothing_new():
         try:
             for i, x in enumerate(gesture.samples):
                 pose = Pose("c", i, 0.0, x.tool, x.p, x.q, x.active, gesture.tool.radius or 0.0)
-                s.submit(lambda pose=pose: s.handle_pose(pose))
+                s.submit(lambda s=s, pose=pose: s.handle_pose(pose))
                 s.submit(s._tick)  # a physics step after every pose, frames included
-            s.submit(lambda: s.place_collider("ball", (0.0, 0.0, 0.005), 0.01))
+            s.submit(lambda s=s: s.place_collider("ball", (0.0, 0.0, 0.005), 0.01))
             for _ in range(20):
                 s.submit(s._tick)
-            s.submit(lambda: s.set_physics("c", d=s.physics.d) if not s.torn else None)
+            s.submit(lambda s=s: s.set_physics("c", d=s.physics.d) if not s.torn else None)
             s.submit(s.snapshot)
-            s.submit(lambda: s.reset("c"))
+            s.submit(lambda s=s: s.reset("c"))
             finished = []
-            s.submit(lambda: finished.append(True))
+            s.submit(lambda finished=finished: finished.append(True))
             s.stop()
             s.join_worker(30.0)
             assert finished, "the session's worker did not get through the gesture"

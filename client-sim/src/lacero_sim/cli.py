@@ -38,7 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--width", type=finite_number("--width"), default=0.0, help="tear width in metres (default 0)")
     r.add_argument("--d", type=finite_number("--d", strict=True), default=None,
                    help="particle range of a new session in metres (default: the server's, 0.133 of the tissue)")
-    r.add_argument("--speed", type=finite_number("--speed", strict=True), default=1.0, help="replay speed factor (default 1)")
+    r.add_argument("--speed", type=finite_number("--speed", strict=True), default=1.0,
+                   help="replay speed factor (default 1)")
     r.add_argument("--join-timeout", type=finite_number("--join-timeout", strict=True), default=30.0,
                    help="seconds to keep retrying the join (default 30)")
     r.add_argument("--out", type=Path, help="write the mirror as an OBJ file at the end")
@@ -189,7 +190,7 @@ def cmd_demo(args) -> int:
     lat = report["latency_ms"]
     print("\n".join([
         "Lacero networked demo: a simulated headset tears the built-in tissue through a server",
-        f"  tissue    built-in slab of skin, 12 x 8 x 1.5 cm (the server generates it; no mesh file)",
+        "  tissue    built-in slab of skin, 12 x 8 x 1.5 cm (the server generates it; no mesh file)",
         f"  gesture   '{args.gesture}' replayed at its recorded 90 Hz: {report['poses']} poses, "
         f"{report['active_poses']} active, width {args.width * 1000:.1f} mm",
         f"  deltas    {report['deltas']} applied to the headset's mirror, each proven equal to the server's "
@@ -199,12 +200,12 @@ def cmd_demo(args) -> int:
         f"max {lat['max']:.2f} ms (a 90 Hz frame is 11.1 ms)",
         f"  traffic   {report['bytes_up']} bytes up, {report['bytes_down']} bytes down "
         f"(snapshot included)",
-        f"  soft body a second headset replays 'grab': it pinches the tissue 1 cm beside the incision, lifts it "
-        f"1.5 cm while pulling it 1 cm sideways, lets go;",
+        "  soft body a second headset replays 'grab': it pinches the tissue 1 cm beside the incision, lifts it "
+        "1.5 cm while pulling it 1 cm sideways, lets go;",
         f"            {soft['frames']} frames of moved vertices at 90 Hz (16-bit positions, mean "
         f"{soft['frame_bytes']['mean']} B; the largest, {soft['frame_bytes']['max']} B, is the last: float32 "
         f"positions of the resting shape), {soft['mismatches']} digest mismatches;",
-        f"            "
+        "            "
         + ("it sprang back and came to rest exactly where it was (same digest as before the grab)"
            if soft["digest"] == report["digest"] else "it has NOT come back to its torn rest shape"),
         f"  result    mirror has {soft['faces']} faces and {soft['vertices']} vertex slots (the tissue's vertices "

@@ -12,7 +12,7 @@ import time
 import zenoh
 
 from lacero_protocol import keys
-from lacero_protocol.messages import (Ack, Control, Delta, Error, Frame, Join, Joined, Message, Pose,
+from lacero_protocol.messages import (Control, Delta, Error, Frame, Join, Joined, Message, Pose,
                                       ProtocolError, Snapshot, SnapshotRequest, decode)
 
 log = logging.getLogger("lacero.sim")

@@ -210,14 +210,14 @@ def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, r
     membership changed, including the new ones (the caller rebuilds their coupling, then clears it).
     ``hist`` holds the stroke's recent steps (rows of HISTORY_COLUMNS, this step last); ``lip_dir`` and
     ``lip_stroke`` (per vertex slot) remember every lip vertex's fan direction and stroke, and this step's lips
-    are written into them. ``touched`` (one int64 per vertex
-    slot) receives the vertices that belong to an affected particle; ``info`` gets their count and the most
-    particles any of them now has (``info[0]``, ``info[1]``), uses ``info[2]`` as the running stamp of
-    ``vstamp`` (one int64 per vertex slot), and gets the longest member list (``info[3]``). ``plist``/``plen``
-    are every particle's member list (rows of ``plist``, one per particle slot): the update walks only the
-    lists of affected particles, so its cost follows the torn region, and rewrites them. The caller keeps
-    ``plist`` wider than the longest list plus the record's new vertices. Returns the new particle high-water mark, or -1 if the particle
-    arrays have too few slots (nothing changed then)."""
+    are written into them. ``touched`` (one int64 per vertex slot) receives the vertices that belong to an
+    affected particle; ``info`` gets their count and the most particles any of them now has (``info[0]``,
+    ``info[1]``), uses ``info[2]`` as the running stamp of ``vstamp`` (one int64 per vertex slot), and gets
+    the longest member list (``info[3]``). ``plist``/``plen`` are every particle's member list (rows of
+    ``plist``, one per particle slot): the update walks only the lists of affected particles, so its cost
+    follows the torn region, and rewrites them. The caller keeps ``plist`` wider than the longest list plus
+    the record's new vertices. Returns the new particle high-water mark, or -1 if the particle arrays have
+    too few slots (nothing changed then)."""
     ncol = vm_part.shape[1]
     # capacity first, so a failure changes nothing: a split takes at most one new slot per particle
     if 2 * p_high > p_rest.shape[0]:
