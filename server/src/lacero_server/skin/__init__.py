@@ -1,0 +1,1 @@
+"""Skinned, animated models: glTF skin loading, clip sampling, linear blend skinning."""

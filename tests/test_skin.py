@@ -1,0 +1,196 @@
+"""Skinned models: the glTF skin reader, clip sampling and linear blend skinning against their references.
+
+The two skinned test files live in ../shared/models/rigged/ (skipped with a reason when absent); accessor
+decoding is also checked on small glTF files built here, in memory.
+"""
+
+from __future__ import annotations
+
+import base64
+from pathlib import Path
+
+import numpy as np
+import pygltflib
+import pytest
+import trimesh
+
+from lacero_server.mesh.io import MeshError
+from lacero_server.skin.gltf import Channel, Clip, _Accessors, load_gltf
+from lacero_server.skin.pose import Skeleton, pack_clip, pose_kernel, skin_kernel
+from lacero_server.skin.reference import joint_matrices_reference, sample_channel, skin_reference
+from meshcheck import shared_model
+
+RIGGED = {"CesiumMan.glb": dict(vertices=3273, faces=4672, joints=19, channels=57, joint_dtype="uint16"),
+          "RiggedSimple.glb": dict(vertices=960, faces=892, joints=4, channels=12, joint_dtype="uint8")}
+
+
+@pytest.fixture(scope="module", params=sorted(RIGGED))
+def rigged(request):
+    return request.param, load_gltf(shared_model(f"rigged/{request.param}"))
+
+
+def test_the_skin_is_read_whole(rigged):
+    name, m = rigged
+    want = RIGGED[name]
+    assert len(m.positions) == want["vertices"] and len(m.faces) == want["faces"]
+    assert len(m.joint_nodes) == len(m.inverse_bind) == want["joints"]
+    assert len(m.clips) == 1 and len(m.clips[0].channels) == want["channels"] and m.clips[0].duration > 0
+    assert m.joints.shape == m.weights.shape == (len(m.positions), 4)
+    assert m.joints.min() >= 0 and m.joints.max() < want["joints"]
+    np.testing.assert_allclose(m.weights.sum(axis=1), 1.0, atol=1e-12)
+    assert (m.weights >= 0).all()
+    # the file's own JOINTS_0 type is the one the reader decoded
+    g = pygltflib.GLTF2().load(str(shared_model(f"rigged/{name}")))
+    prim = g.meshes[0].primitives[0]
+    assert {5121: "uint8", 5123: "uint16"}[g.accessors[prim.attributes.JOINTS_0].componentType] == want["joint_dtype"]
+    # parents come before their children
+    assert all(p < i for i, p in enumerate(m.node_parent) if p >= 0)
+    assert set(m.corner) == {"uv", "normal"} and m.corner["uv"].shape == (len(m.faces), 3, 2)
+
+
+def test_skinning_the_rest_pose_gives_the_stored_mesh_in_its_place(rigged):
+    _, m = rigged
+    sk = Skeleton(m)
+    mats = sk.pose(None, 0.0)
+    out = np.empty_like(m.positions)
+    skin_kernel(m.positions, m.joints, m.weights, mats, out)
+    w = sk.world(m.mesh_node)
+    placed = m.positions @ w[:3, :3].T + w[:3, 3]
+    size = np.ptp(placed, axis=0).max()
+    assert np.abs(out - placed).max() <= 1e-6 * size
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_joint_matrices_match_the_reference_at_any_time(rigged, seed):
+    _, m = rigged
+    sk = Skeleton(m)
+    rng = np.random.default_rng(seed)
+    duration = m.clips[0].duration
+    keys = np.unique(np.concatenate([c.times for c in m.clips[0].channels]))
+    times = np.concatenate([rng.uniform(-0.5, duration + 0.5, 20), keys[:5], [0.0, duration]])
+    for t in times:
+        got = sk.pose(0, t)
+        want = joint_matrices_reference(m, 0, t)
+        assert np.abs(got - want).max() <= 1e-9, t
+    np.testing.assert_allclose(sk.pose(None, 0.0), joint_matrices_reference(m, None, 0.0), atol=1e-12)
+
+
+def test_skinning_matches_the_reference_and_moves_the_model(rigged):
+    _, m = rigged
+    sk = Skeleton(m)
+    out = np.empty_like(m.positions)
+    rest = np.empty_like(m.positions)
+    skin_kernel(m.positions, m.joints, m.weights, sk.pose(None, 0.0), rest)
+    moved = 0.0
+    for t in np.linspace(0.0, m.clips[0].duration, 7):
+        mats = sk.pose(0, t)
+        skin_kernel(m.positions, m.joints, m.weights, mats, out)
+        want = skin_reference(m.positions, m.joints, m.weights, mats)
+        size = np.ptp(want, axis=0).max()
+        assert np.abs(out - want).max() <= 1e-12 * size
+        moved = max(moved, np.abs(out - rest).max() / size)
+    assert moved > 0.02  # the clip really animates the mesh
+
+
+# -- interpolation, on clips made here ------------------------------------------------------------------------
+
+
+def _pose_of(channel: Channel, t: float) -> np.ndarray:
+    """The sampled TRS of node 0 through the kernel."""
+    pc = pack_clip(Clip("c", [channel]))
+    trs = np.zeros((1, 10))
+    rest = np.array([[0, 0, 0, 0, 0, 0, 1, 1, 1, 1]], float)
+    pose_kernel(t, rest, pc.node, pc.path, pc.interp, pc.start, pc.times, pc.values, np.array([-1]),
+                np.zeros(1, bool), np.eye(4)[None], np.zeros(0, np.int64), np.zeros((0, 4, 4)), trs,
+                np.zeros((1, 4, 4)), np.zeros((0, 4, 4)))
+    return trs[0]
+
+
+def test_step_linear_and_cubic_translation():
+    times = np.array([0.0, 1.0, 3.0])
+    vals = np.array([[0.0, 0, 0], [1.0, 2, 0], [3.0, 2, 4]])
+    step = Channel(0, "translation", "STEP", times, vals)
+    lin = Channel(0, "translation", "LINEAR", times, vals)
+    tangents = np.zeros((3, 3, 3))
+    tangents[:, 1] = vals
+    cub = Channel(0, "translation", "CUBICSPLINE", times, tangents)
+    for t in (-1.0, 0.0, 0.25, 1.0, 2.0, 2.999, 3.0, 9.0):
+        for ch in (step, lin, cub):
+            np.testing.assert_allclose(_pose_of(ch, t)[:3], sample_channel(ch, t), atol=1e-12)
+    np.testing.assert_allclose(_pose_of(step, 0.9)[:3], [0, 0, 0])
+    np.testing.assert_allclose(_pose_of(lin, 2.0)[:3], [2, 2, 2])
+    np.testing.assert_allclose(_pose_of(cub, 0.5)[:3], [0.5, 1, 0])  # zero tangents: smoothstep midpoint
+    # tangents scale with the key interval: a straight line through the keys at unit speed
+    line = Channel(0, "translation", "CUBICSPLINE", np.array([0.0, 2.0]),
+                   np.array([[[1.0, 0, 0], [0, 0, 0], [1, 0, 0]], [[1, 0, 0], [2, 0, 0], [1, 0, 0]]]))
+    np.testing.assert_allclose(_pose_of(line, 0.5)[:3], [0.5, 0, 0], atol=1e-12)
+
+
+def test_rotation_slerps_the_short_way_and_stays_unit():
+    a = np.array([0.0, 0, 0, 1])
+    b = -np.array([0.0, 0, np.sin(np.pi / 4), np.cos(np.pi / 4)])  # 90 degrees about z, the long-way sign
+    ch = Channel(0, "rotation", "LINEAR", np.array([0.0, 1.0]), np.stack([a, b]))
+    q = _pose_of(ch, 0.5)[3:7]
+    assert abs(np.linalg.norm(q) - 1) < 1e-12
+    np.testing.assert_allclose(np.abs(q), [0, 0, np.sin(np.pi / 8), np.cos(np.pi / 8)], atol=1e-12)
+    np.testing.assert_allclose(q, sample_channel(ch, 0.5), atol=1e-12)
+
+
+# -- accessor decoding on files made here ---------------------------------------------------------------------
+
+
+def _gltf_with(blob: bytes, views, accessors) -> pygltflib.GLTF2:
+    uri = "data:application/octet-stream;base64," + base64.b64encode(blob).decode()
+    return pygltflib.GLTF2(buffers=[pygltflib.Buffer(uri=uri, byteLength=len(blob))],
+                           bufferViews=[pygltflib.BufferView(**v) for v in views],
+                           accessors=[pygltflib.Accessor(**a) for a in accessors])
+
+
+def test_interleaved_normalised_and_sparse_accessors():
+    # two vertices interleaved: a float32 VEC3 then normalised uint8 VEC4 weights and uint16 VEC4 joints
+    rows = []
+    for p, w, j in (((1.0, 2.0, 3.0), (255, 0, 0, 0), (1, 2, 3, 4)), ((4.0, 5.0, 6.0), (128, 127, 0, 0), (9, 8, 7, 6))):
+        rows.append(np.array(p, "<f4").tobytes() + bytes(w) + np.array(j, "<u2").tobytes())
+    stride = len(rows[0])
+    # sparse: replace element 1 of a 3-float accessor with 7
+    sparse_idx = np.array([1], "<u2").tobytes() + b"\0\0"
+    sparse_val = np.array([7.0], "<f4").tobytes()
+    base = np.array([0.5, 0.5, 0.5], "<f4").tobytes()
+    blob = b"".join(rows) + base + sparse_idx + sparse_val
+    n = len(b"".join(rows))
+    g = _gltf_with(blob, [dict(buffer=0, byteOffset=0, byteLength=n, byteStride=stride),
+                          dict(buffer=0, byteOffset=n, byteLength=12), dict(buffer=0, byteOffset=n + 12, byteLength=4),
+                          dict(buffer=0, byteOffset=n + 16, byteLength=4)],
+                   [dict(bufferView=0, byteOffset=0, componentType=5126, count=2, type="VEC3"),
+                    dict(bufferView=0, byteOffset=12, componentType=5121, count=2, type="VEC4", normalized=True),
+                    dict(bufferView=0, byteOffset=16, componentType=5123, count=2, type="VEC4"),
+                    dict(bufferView=1, componentType=5126, count=3, type="SCALAR",
+                         sparse=pygltflib.Sparse(count=1,
+                                                 indices=pygltflib.AccessorSparseIndices(bufferView=2,
+                                                                                         componentType=5123),
+                                                 values=pygltflib.AccessorSparseValues(bufferView=3)))])
+    acc = _Accessors(g, Path("made.gltf"))
+    np.testing.assert_array_equal(acc.read(0, "POSITION"), [[1, 2, 3], [4, 5, 6]])
+    np.testing.assert_allclose(acc.read(1, "WEIGHTS_0"), [[1, 0, 0, 0], [128 / 255, 127 / 255, 0, 0]])
+    assert acc.read(2, "JOINTS_0").dtype == np.uint16
+    np.testing.assert_array_equal(acc.read(2, "JOINTS_0"), [[1, 2, 3, 4], [9, 8, 7, 6]])
+    np.testing.assert_array_equal(acc.read(3, "x").ravel(), [0.5, 7.0, 0.5])
+    with pytest.raises(MeshError, match="accessor 9"):
+        acc.read(9, "NORMAL")
+    short = _gltf_with(blob[:20], [dict(buffer=0, byteOffset=0, byteLength=20)],
+                       [dict(bufferView=0, componentType=5126, count=3, type="VEC3")])
+    with pytest.raises(MeshError, match="runs past"):
+        _Accessors(short, Path("short.gltf")).read(0, "POSITION")
+
+
+def test_files_that_are_not_skinned_models(tmp_path):
+    with pytest.raises(MeshError, match="no such file"):
+        load_gltf(tmp_path / "none.glb")
+    junk = tmp_path / "junk.glb"
+    junk.write_bytes(b"not a gltf at all")
+    with pytest.raises(MeshError, match="junk.glb"):
+        load_gltf(junk)
+    plain = tmp_path / "box.glb"
+    trimesh.creation.box().export(str(plain))
+    with pytest.raises(MeshError, match="no node has both a mesh and a skin"):
+        load_gltf(plain)
