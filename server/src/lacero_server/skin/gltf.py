@@ -249,7 +249,7 @@ def load_gltf(path: str | Path) -> SkinnedModel:
             raise MeshError(f"{path}: JOINTS_0 names a joint the skin does not have")
         pos_parts.append(p)
         face_parts.append(f + base)
-        joint_parts.append(j.astype(np.int64))
+        joint_parts.append(j.astype(np.int32))
         weight_parts.append(w)
         if a.TEXCOORD_0 is not None:
             uv_parts.append(acc.read(a.TEXCOORD_0, "TEXCOORD_0").astype(np.float64)[f])
