@@ -194,3 +194,94 @@ def test_files_that_are_not_skinned_models(tmp_path):
     trimesh.creation.box().export(str(plain))
     with pytest.raises(MeshError, match="no node has both a mesh and a skin"):
         load_gltf(plain)
+
+
+# -- the offline tear of a skinned glb ----------------------------------------------------------------------------
+
+
+def _cut(tmp_path: Path, y: float, x0: float, x1: float, z: float, blade: float) -> Path:
+    """A horizontal cut at height y in the world frame (y up), the blade standing along +z."""
+    import json
+    import math
+
+    q = [math.sin(math.pi / 4), 0.0, 0.0, math.cos(math.pi / 4)]
+    lines = [json.dumps({"format": "lacero-gesture", "version": 1, "tool": {"kind": "scalpel", "blade_length": blade}}),
+             json.dumps({"t": 0.0, "p": [x0, y, z], "q": q, "active": False})]
+    for i in range(61):
+        lines.append(json.dumps({"t": (i + 1) / 90, "p": [x0 + (x1 - x0) * i / 60, y, z], "q": q, "active": True}))
+    path = tmp_path / "cut.jsonl"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+CUTS = {"CesiumMan.glb": dict(y=1.1, x0=-0.3, x1=0.25, z=-0.3, blade=0.6),
+        "RiggedSimple.glb": dict(y=4.0, x0=-1.5, x1=1.5, z=-1.5, blade=3.0)}
+
+
+@pytest.mark.parametrize("name", sorted(CUTS))
+def test_a_torn_skinned_glb_keeps_everything_and_still_animates(tmp_path, name):
+    from lacero_server.cli import main
+
+    src = shared_model(f"rigged/{name}")
+    out = tmp_path / "torn.glb"
+    assert main(["tear", str(src), str(_cut(tmp_path, **CUTS[name])), "--out", str(out)]) == 0
+    a, b = load_gltf(src), load_gltf(out)
+    assert len(b.faces) > len(a.faces) and len(b.positions) > len(a.positions)  # it tore
+    # the skin, the hierarchy and the clips are the input's
+    np.testing.assert_array_equal(a.joint_nodes, b.joint_nodes)
+    np.testing.assert_array_equal(a.inverse_bind, b.inverse_bind)
+    assert a.node_names == b.node_names and np.array_equal(a.node_parent, b.node_parent)
+    for ca, cb in zip(a.clips[0].channels, b.clips[0].channels, strict=True):
+        assert (ca.node, ca.path, ca.interpolation) == (cb.node, cb.path, cb.interpolation)
+        np.testing.assert_array_equal(ca.values, cb.values)
+    ga, gb = (pygltflib.GLTF2().load(str(p)) for p in (src, out))
+    for what in ("materials", "textures", "images", "samplers", "skins", "animations"):
+        assert len(getattr(ga, what) or []) == len(getattr(gb, what) or []), what
+    assert gb.accessors[gb.meshes[0].primitives[0].attributes.WEIGHTS_0].componentType == 5126  # float32
+    # weights: at most 4 influences, summing to 1
+    np.testing.assert_allclose(b.weights.sum(axis=1), 1.0, atol=1e-6)
+    assert ((b.weights > 0).sum(axis=1) <= 4).all() and (b.weights >= 0).all()
+    # the untouched vertices skin exactly as before, at any frame of the clip (a file may hold copies of one
+    # position with different influences, so a vertex is matched by its position and its weights)
+    def key(m, i):
+        return tuple(np.round(m.positions[i], 6)) + tuple(np.round(m.weights[i], 5))
+
+    where = {}
+    for i in range(len(b.positions)):
+        where.setdefault(key(b, i), i)
+    idx = np.array([where.get(key(a, i), -1) for i in range(len(a.positions))])
+    kept = idx >= 0
+    assert kept.mean() > 0.8
+    ska, skb = Skeleton(a), Skeleton(b)
+    oa, ob = np.empty_like(a.positions), np.empty_like(b.positions)
+    size = np.ptp(a.positions, axis=0).max()
+    for t in (0.0, 0.37, a.clips[0].duration * 0.8):
+        skin_kernel(a.positions, a.joints, a.weights, ska.pose(0, t), oa)
+        skin_kernel(b.positions, b.joints, b.weights, skb.pose(0, t), ob)
+        assert np.abs(oa[kept] - ob[idx[kept]]).max() <= 1e-6 * size
+        # and every vertex, new ones included, matches a reference skinning of the torn rest mesh
+        np.testing.assert_allclose(ob, skin_reference(b.positions, b.joints, b.weights, skb.pose(0, t)),
+                                   atol=1e-9 * size)
+    # the input's seam splits are kept: away from the cut, every input vertex (position and UV: the copies of
+    # a seam differ by UV) is still a vertex of its own in the output
+    def vertex_uv(m):
+        uv = np.zeros((len(m.positions), 2))
+        uv[m.faces.ravel()] = m.corner["uv"].reshape(-1, 2)
+        return uv
+
+    ua, ub = vertex_uv(a), vertex_uv(b)
+    out_keys = {tuple(np.round(b.positions[i], 6)) + tuple(np.round(ub[i], 6)) for i in range(len(b.positions))}
+    in_keys = [tuple(np.round(a.positions[i], 6)) + tuple(np.round(ua[i], 6)) for i in range(len(a.positions))]
+    assert np.mean([k in out_keys for k in in_keys]) > 0.8
+    assert len(b.positions) - len(np.unique(b.positions, axis=0)) >= 0.8 * (
+        len(a.positions) - len(np.unique(a.positions, axis=0)))  # as many split copies as the input had
+    assert trimesh.load(str(out)).geometry  # an ordinary reader opens it too
+
+
+def test_a_skinned_model_is_written_as_glb(tmp_path, capsys):
+    from lacero_server.cli import main
+
+    src = shared_model("rigged/RiggedSimple.glb")
+    code = main(["tear", str(src), str(_cut(tmp_path, **CUTS["RiggedSimple.glb"])), "--out", str(tmp_path / "x.obj")])
+    assert code == 2 and "written as .glb" in capsys.readouterr().err
+    assert not list(tmp_path.glob("x.*"))

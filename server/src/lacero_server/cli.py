@@ -85,6 +85,7 @@ def cmd_tear(args) -> int:
 
     from .mesh.io import MeshError, load_mesh, save_mesh, write_atomic
     from .offline import tear_gesture
+    from .skin.glbio import is_skinned, load_skinned, save_skinned
     from .tear.warmup import warm_up
 
     try:
@@ -99,7 +100,10 @@ def cmd_tear(args) -> int:
         if gesture.tool.kind != "scalpel":
             raise GestureError(f"{args.gesture}:1: offline tearing needs a scalpel gesture, "
                                f"got tool kind {gesture.tool.kind!r}")
-        loaded = load_mesh(args.mesh)
+        skinned = args.mesh.suffix.lower() in (".glb", ".gltf") and args.mesh.is_file() and is_skinned(args.mesh)
+        if skinned and suffix != "glb":
+            raise ValueError(f"{args.out}: {args.mesh} is a skinned model, which is written as .glb")
+        loaded = load_skinned(args.mesh) if skinned else load_mesh(args.mesh)
     except (GestureError, MeshError, ValueError) as exc:
         print(f"lacero-server tear: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -107,7 +111,8 @@ def cmd_tear(args) -> int:
     _, report = tear_gesture(loaded.mesh, gesture, args.width, args.open, cold_start_ms=cold)
     report["mesh"] = str(args.mesh)
     report["gesture"] = str(args.gesture)
-    save_mesh(loaded, loaded.mesh, args.out)
+    report["skinned"] = skinned
+    (save_skinned if skinned else save_mesh)(loaded, loaded.mesh, args.out)
     if args.report is not None:
         write_atomic(args.report, (json.dumps(report, indent=1) + "\n").encode())
     print(f"torn {args.mesh}: {report['steps']} steps, p50 {report['p50_ms']:.3f} ms, "

@@ -69,6 +69,7 @@ class SkinnedModel:
     node_matrix: dict[int, np.ndarray] = field(default_factory=dict)
     clips: list[Clip] = field(default_factory=list)
     mesh_node: int = -1  # the skinned mesh's node (its transform places the rest mesh in the scene)
+    face_part: np.ndarray | None = None  # (m,) the index of the primitive each face came from
     corner: dict[str, np.ndarray] = field(default_factory=dict)  # per face corner: uv (m, 3, 2), normal (m, 3, 3)
 
 
@@ -226,8 +227,9 @@ def load_gltf(path: str | Path) -> SkinnedModel:
         inverse_bind = np.repeat(np.eye(4)[None], len(joint_nodes), axis=0)
     # the mesh: every triangle primitive
     pos_parts, face_parts, joint_parts, weight_parts, uv_parts, normal_parts = [], [], [], [], [], []
+    part_parts = []
     base = 0
-    for prim in gltf.meshes[nodes[mesh_node].mesh].primitives:
+    for pi, prim in enumerate(gltf.meshes[nodes[mesh_node].mesh].primitives):
         if prim.mode not in (None, 4):
             continue
         a = prim.attributes
@@ -249,6 +251,7 @@ def load_gltf(path: str | Path) -> SkinnedModel:
             raise MeshError(f"{path}: JOINTS_0 names a joint the skin does not have")
         pos_parts.append(p)
         face_parts.append(f + base)
+        part_parts.append(np.full(len(f), pi, np.int64))
         joint_parts.append(j.astype(np.int32))
         weight_parts.append(w)
         if a.TEXCOORD_0 is not None:
@@ -269,7 +272,8 @@ def load_gltf(path: str | Path) -> SkinnedModel:
         corner["normal"] = np.concatenate(normal_parts)
     model = SkinnedModel(path, np.concatenate(pos_parts), np.concatenate(face_parts), np.concatenate(joint_parts),
                          weights / total, joint_nodes, inverse_bind, [nodes[i].name or f"node{i}" for i in order],
-                         node_parent, node_trs, node_matrix, mesh_node=int(rank[mesh_node]), corner=corner)
+                         node_parent, node_trs, node_matrix, mesh_node=int(rank[mesh_node]),
+                         face_part=np.concatenate(part_parts), corner=corner)
     # the clips
     for ai, anim in enumerate(gltf.animations or []):
         channels = []
