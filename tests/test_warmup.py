@@ -7,6 +7,7 @@ from lacero_protocol.messages import Pose
 from lacero_server.service import digest, frames
 from lacero_server.service.server import default_tissue
 from lacero_server.service.session import Session, SessionLimits
+from lacero_server.skin import pose
 from lacero_server.softbody import kernels as soft_kernels
 from lacero_server.softbody import particles
 from lacero_server.tear import blade, grid, kernels
@@ -16,7 +17,7 @@ from lacero_sim import gestures
 ENTRY_POINTS = (digest.term_sum, kernels.plan_step, grid.grid_insert, grid.grid_query,
                 blade.pieces_kernel, particles.decompose_kernel,
                 soft_kernels.update_pairs, soft_kernels.tear_update, soft_kernels.physics_step, soft_kernels.blend,
-                frames.moved_vertices)
+                frames.moved_vertices, pose.pose_kernel, pose.skin_kernel, soft_kernels.follow_rest)
 
 
 def test_a_session_after_warm_up_compiles_nothing_new():
@@ -43,4 +44,36 @@ def test_a_session_after_warm_up_compiles_nothing_new():
             assert finished, "the session's worker did not get through the gesture"
         finally:
             s.stop()
+    assert {f.__name__: len(f.signatures) for f in ENTRY_POINTS} == before
+
+
+def test_a_skinned_session_after_warm_up_compiles_nothing_new():
+    import math
+
+    from lacero_server.mesh.tissue import TissueMesh
+    from lacero_server.skin.glbio import load_skinned
+    from meshcheck import shared_model
+
+    loaded = load_skinned(shared_model("rigged/CesiumMan.glb"))
+    warm_up()
+    before = {f.__name__: len(f.signatures) for f in ENTRY_POINTS}
+    m = loaded.mesh
+    faces = m.alive_faces()
+    pos, fv = m.vertex_pos[: m.vertex_count].copy(), m.face_vert[faces].copy()
+    corner = {k: v[faces].copy() for k, v in m.corner_attr.items() if k != "part"}
+    s = Session("skin", lambda: TissueMesh(pos, fv, corner), 0.0, 0.6, lambda b: None, SessionLimits(),
+                skin=(loaded.model, loaded.placement))
+    try:
+        s.submit(lambda: s.animate("play"))
+        q = (math.sin(math.pi / 4), 0.0, 0.0, math.cos(math.pi / 4))
+        for i in range(20):
+            s.submit(s._tick)
+            s.submit(lambda i=i: s.handle_pose(Pose("c", i, 0.0, "scalpel", (-0.3 + 0.02 * i, 1.1, -0.3), q, True)))
+        finished = []
+        s.submit(lambda: finished.append(s.torn))
+        s.stop()
+        s.join_worker(30.0)
+        assert finished == [True]
+    finally:
+        s.stop()
     assert {f.__name__: len(f.signatures) for f in ENTRY_POINTS} == before

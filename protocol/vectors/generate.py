@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from lacero_protocol import digest as dg
-from lacero_protocol.messages import (IDENTITY, Ack, Control, Delta, Error, Frame, Join, Joined, Particles,
-                                      Physics, Pose, Snapshot, SnapshotRequest, dequantise)
+from lacero_protocol.messages import (IDENTITY, Ack, Animation, Control, Delta, Error, Frame, Join, Joined,
+                                      Particles, Physics, Pose, Snapshot, SnapshotRequest, dequantise)
 
 HERE = Path(__file__).resolve().parent
 _DTYPES = {"f4x3": "float32", "f4x6": "float32", "f4x9": "float32", "u4": "uint32", "u4x3": "uint32",
@@ -81,6 +81,9 @@ def vectors():
         "control_physics": Control("headset-1", "set_physics", stiffness=300.0, damping=15.0, coupling=0.6),
         "control_collider": Control("headset-1", "place_collider", name="ball", centre=(0.005, 0.005, 0.012),
                                     radius=0.01),
+        "control_play": Control("headset-1", "play", clip="walk", loop=True),
+        "control_seek": Control("headset-1", "seek", time=0.75),
+        "animation": Animation("demo", "walk", "walk\nrun", 0.75, 2.0, True, True, 12),
         "physics": Physics("demo", 300.0, 15.0, 0.6, 0.016, 90.0, 83, 1, 3),
         "particles": Particles("demo", 3, POSITIONS[:2] + np.float32(0.001), POSITIONS[:2],
                                np.array([3, 2], np.uint32)),

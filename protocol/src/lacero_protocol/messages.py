@@ -82,7 +82,7 @@ def _check(kind: str, name: str, ftype: str, value):
         if value is not None and type(value) is not str:
             raise ProtocolError(f"{kind}.{name} must be a string or nil")
         return value
-    if ftype == "int?" or ftype == "float?":
+    if ftype == "int?" or ftype == "float?" or ftype == "bool?":
         return None if value is None else _check(kind, name, ftype[:-1], value)
     if ftype.endswith("?") and ftype.startswith("vec"):
         return None if value is None else _check(kind, name, ftype[:-1], value)
@@ -252,11 +252,12 @@ class Control(Message):
 
     KIND: ClassVar[str] = "control"
     OPS: ClassVar = ("leave", "reset", "close", "set_transform", "set_physics", "get_physics", "place_collider",
-                     "remove_collider", "particles")
+                     "remove_collider", "particles", "play", "pause", "seek", "get_animation")
     PHYSICS: ClassVar = ("stiffness", "damping", "coupling", "d", "rate")
     FIELDS: ClassVar = (("client", "str"), ("op", "str"), ("transform", "vec16?"), ("stiffness", "float?"),
                         ("damping", "float?"), ("coupling", "float?"), ("d", "float?"), ("rate", "float?"),
-                        ("name", "str?"), ("centre", "vec3?"), ("radius", "float?"))
+                        ("name", "str?"), ("centre", "vec3?"), ("radius", "float?"), ("clip", "str?"),
+                        ("time", "float?"), ("loop", "bool?"))
     client: str
     op: str
     transform: tuple | None = None
@@ -268,6 +269,9 @@ class Control(Message):
     name: str | None = None  # a collider's name
     centre: tuple | None = None  # a collider's centre, world frame
     radius: float | None = None  # a collider's radius
+    clip: str | None = None  # play: the clip to play, by name (None: the current one)
+    time: float | None = None  # seek: seconds into the clip
+    loop: bool | None = None  # play: loop the clip (None: as before)
 
 
 @_register
@@ -333,6 +337,24 @@ class Physics(Message):
     rate: float
     particles: int
     colliders: int
+    seq: int
+
+
+@_register
+@dataclass(frozen=True)
+class Animation(Message):
+    """Reply to ``play``, ``pause``, ``seek`` and ``get_animation``: the clip player of a skinned session."""
+
+    KIND: ClassVar[str] = "animation"
+    FIELDS: ClassVar = (("session", "str"), ("clip", "str"), ("clips", "str"), ("time", "float"),
+                        ("duration", "float"), ("playing", "bool"), ("loop", "bool"), ("seq", "int"))
+    session: str
+    clip: str  # the current clip's name
+    clips: str  # every clip's name, in the file's order, separated by newlines
+    time: float
+    duration: float
+    playing: bool
+    loop: bool
     seq: int
 
 
@@ -437,6 +459,8 @@ def _validate(msg: Message) -> None:
         raise ProtocolError(f"control.name is required for {msg.op}")
     if isinstance(msg, Control) and msg.radius is not None and not msg.radius > 0:
         raise ProtocolError("control.radius must be > 0")
+    if isinstance(msg, Control) and msg.op == "seek" and msg.time is None:
+        raise ProtocolError("control.time is required for seek")
     if isinstance(msg, Pose) and msg.radius < 0:
         raise ProtocolError("pose.radius must be >= 0", "bad_pose")
     if isinstance(msg, Frame):

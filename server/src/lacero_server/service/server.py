@@ -171,7 +171,7 @@ class Server:
                 self._reply(query, Error("bad_physics", str(exc), key))
                 return
             try:
-                make = self._mesh_factory(msg.mesh)
+                make, skin = self._mesh_factory(msg.mesh)
                 mesh = make()
             except ValueError as exc:
                 self._reply(query, Error("bad_mesh", str(exc), key))
@@ -183,7 +183,7 @@ class Server:
             pub = self.z.declare_publisher(keys.delta(sid), congestion_control=zenoh.CongestionControl.BLOCK,
                                            express=True)
             session = Session(sid, lambda first=[mesh]: first.pop() if first else make(), msg.width,
-                              msg.blade_length, pub.put, SessionLimits(self.config.max_vertices), physics)
+                              msg.blade_length, pub.put, SessionLimits(self.config.max_vertices), physics, skin)
             with self._lock:
                 self.sessions[sid] = session
                 self._publishers[sid] = pub
@@ -199,10 +199,22 @@ class Server:
         session.submit(joined)
 
     def _mesh_factory(self, name):
+        """(a function making the session's tissue mesh afresh, (skinned model, placement) or None)."""
         if name is None:
-            return default_tissue
+            return default_tissue, None
         from ..mesh.io import MeshError, load_mesh
+        from ..skin.glbio import is_skinned, load_skinned
         path = self.resolve_mesh(name)
+        if path.suffix.lower() in (".glb", ".gltf") and is_skinned(path):
+            try:
+                loaded = load_skinned(path)
+            except MeshError as exc:
+                raise ValueError(str(exc)) from None
+            m = loaded.mesh
+            faces = m.alive_faces()
+            pos, fv = m.vertex_pos[: m.vertex_count].copy(), m.face_vert[faces].copy()
+            corner = {k: v[faces].copy() for k, v in m.corner_attr.items() if k != "part"}
+            return (lambda: TissueMesh(pos, fv, corner)), (loaded.model, loaded.placement)
         try:
             loaded = load_mesh(path)
         except MeshError as exc:
@@ -212,7 +224,7 @@ class Server:
         pos, fv = m.vertex_pos[: m.vertex_count].copy(), m.face_vert[faces].copy()
         # the corner attributes a client draws with; a scene's node bookkeeping stays with the file
         corner = {k: v[faces].copy() for k, v in m.corner_attr.items() if k in ("uv", "normal")}
-        return lambda: TissueMesh(pos, fv, corner)
+        return (lambda: TissueMesh(pos, fv, corner)), None
 
     def _control(self, query, session: Session, msg: Control) -> None:
         key = str(query.key_expr)
@@ -247,6 +259,14 @@ class Server:
                     raise _Refused("unknown_collider", exc.args[0]) from None
             elif msg.op == "particles":
                 reply = session.particles_reply()
+            elif msg.op in ("play", "pause", "seek", "get_animation"):
+                try:
+                    reply = session.animation_reply() if msg.op == "get_animation" and session.skinned else \
+                        session.animate(msg.op, msg.clip, msg.time, msg.loop)
+                except ValueError as exc:
+                    raise _Refused("not_animated", str(exc)) from None
+                except KeyError as exc:
+                    raise _Refused("unknown_clip", exc.args[0]) from None
         except _Refused as exc:
             self._reply(query, Error(exc.code, exc.message, key))
             return

@@ -23,7 +23,7 @@ from typing import Callable
 import numpy as np
 
 from lacero_protocol import digest as dg
-from lacero_protocol.messages import IDENTITY, Delta, Error, Frame, Particles, Physics, Pose, Snapshot
+from lacero_protocol.messages import IDENTITY, Animation, Delta, Error, Frame, Particles, Physics, Pose, Snapshot
 
 from ..mesh.tissue import TissueMesh
 from ..softbody.body import PhysicsParams, SoftBody
@@ -84,9 +84,11 @@ SLEEP_SPEED_FRACTION = 1e-3
 
 class Session:
     def __init__(self, session_id: str, make_mesh: Callable[[], TissueMesh], width: float, blade_length: float,
-                 publish: Callable[[bytes], None], limits: SessionLimits, physics: PhysicsParams | None = None):
+                 publish: Callable[[bytes], None], limits: SessionLimits, physics: PhysicsParams | None = None,
+                 skin=None):
         self.id = session_id
         self._make_mesh = make_mesh
+        self._skin = skin  # (SkinnedModel, placement) of a skinned model, or None
         self.width = width
         self.blade_length = blade_length
         self._publish = publish
@@ -116,11 +118,17 @@ class Session:
         self._centre, self._half, self._size = (lo + hi) / 2, (hi - lo) / 2, float((hi - lo).max())
         self.soft = SoftBody(self.mesh, self.physics)
         self.physics = self.soft.params  # with d resolved for this tissue
+        self.skinned = None
+        if self._skin is not None:
+            from ..skin.animated import SkinnedTissue
+            self.skinned = SkinnedTissue(self._skin[0], self.mesh, self._skin[1])
+        self._grid_stale = False  # the animation moved the tissue since the tear engine's grid was built
         self.frames = FrameEncoder(lo, hi, self.mesh.vertex_pos[: self.mesh.vertex_count])
         self.grabbers: dict[str, np.ndarray] = {}  # client -> tool position (mesh frame) while it holds
         self.probes: dict[str, tuple[np.ndarray, float]] = {}  # client -> (centre, radius) while active
         self.torn = False
         self.awake = False
+        self._pose_pending = False
         self._slow_steps = 0
         self.digest = self._full_digest()
         self._leaving = 0
@@ -206,13 +214,20 @@ class Session:
         if self._next_tick < now - 2 * dt:  # fell behind (a long tear, a busy machine): do not catch up
             self._next_tick = now + dt
         soft = self.soft
+        playing = self.skinned is not None and self.skinned.state.playing
+        if playing or self._pose_pending:
+            if playing:
+                self.skinned.advance(dt)
+            soft.follow_rest(self.skinned.pose_at(self.skinned.state.time))
+            self._pose_pending = False
+            self._grid_stale = True
         vmax = soft.step(dt, self.grabbers, self._spheres())
         self.engine.grid_slack = 2.0 * soft.drift  # faces entered since the rebuild may have moved twice as far
         if soft.drift > 0.5 * self.engine.grid.cell:
             self.engine.rebuild_grid()
             soft.mark_grid()
         self._send_frame()
-        if self.grabbers or self.probes or vmax > SLEEP_SPEED_FRACTION * self._size:
+        if self.grabbers or self.probes or playing or vmax > SLEEP_SPEED_FRACTION * self._size:
             self._slow_steps = 0
             return
         self._slow_steps += 1
@@ -278,6 +293,10 @@ class Session:
         else:
             q_mesh = pose.q if self._identity else _quat_mul(self._qinv, np.asarray(pose.q, np.float64))
             tip, end = blade_segment(p_mesh, q_mesh, self.blades.get(pose.client, self.blade_length))
+            if self._grid_stale:  # the animation moved the tissue: index its faces where they are now
+                self.engine.rebuild_grid()
+                self.soft.mark_grid()
+                self._grid_stale = False
             result = self.engine.step(BladeSample(tip, end, True), key=pose.client)
             record = result.record
             err = None
@@ -286,6 +305,8 @@ class Session:
             # after the delta is out (it does not depend on the particles), before the next physics step
             self.torn = True
             self.soft.after_tear(result, self.engine.tol.plane)
+            if self.skinned is not None:
+                self.skinned.after_tear(record, result.root_corners)
         return err
 
     def _tool_pose(self, pose: Pose, p_mesh: np.ndarray) -> None:
@@ -418,6 +439,45 @@ class Session:
         if self.colliders.pop(name, None) is None:
             raise KeyError(f"no collider {name!r} in session {self.id}")
         self.wake()
+
+    # -- the clip player of a skinned model (run on the worker) --------------------------------------------------
+
+    def animation_reply(self) -> Animation:
+        sk = self.skinned
+        st = sk.state
+        names = sk.clip_names
+        return Animation(self.id, names[st.clip] if names else "", "\n".join(names), st.time, sk.duration,
+                         st.playing, st.loop, self.seq)
+
+    def animate(self, op: str, clip: str | None = None, t: float | None = None, loop: bool | None = None):
+        """``play`` (a clip by name, from its start if it is another one; ``loop``), ``pause`` or ``seek``
+        (to ``t`` seconds, clamped to the clip). ValueError for a session without a skinned model or a clip
+        it does not have."""
+        sk = self.skinned
+        if sk is None:
+            raise ValueError(f"session {self.id} holds no skinned model: it has nothing to animate")
+        st = sk.state
+        if op == "play":
+            if clip is not None:
+                if clip not in sk.clip_names:
+                    raise KeyError(f"no clip {clip!r}; the model has {', '.join(sk.clip_names) or 'none'}")
+                k = sk.clip_names.index(clip)
+                if k != st.clip:
+                    st.clip, st.time = k, 0.0
+            if not sk.clip_names:
+                raise KeyError("the model has no clip to play")
+            if loop is not None:
+                st.loop = bool(loop)
+            if not st.loop and st.time >= sk.duration:
+                st.time = 0.0
+            st.playing = True
+        elif op == "pause":
+            st.playing = False
+        elif op == "seek":
+            st.time = min(max(float(t), 0.0), sk.duration)
+        self._pose_pending = True
+        self.wake()
+        return self.animation_reply()
 
     def particles_reply(self) -> Particles:
         a = self.soft.alive_particles()

@@ -317,6 +317,15 @@ class SoftBody:
         """The largest distance a drawn vertex has moved since :meth:`mark_grid`."""
         return float(self._drift[0])
 
+    def follow_rest(self, rest: np.ndarray) -> None:
+        """A new rest shape for the drawn vertex slots (``rest`` (vertex_count, 3), e.g. a skinned pose): the
+        particles' rest positions follow it and their deformation rides along (call before :meth:`step`)."""
+        n = self.mesh.vertex_count
+        if len(self.rest_v) < self.mesh.vertex_capacity:
+            self._grow_vertices(self.mesh.vertex_capacity)
+        kernels.follow_rest(n, np.ascontiguousarray(rest[:n]), self.rest_v, self._plist, self._plen, self.p_high,
+                            self.p_alive, self.p_rest, self.p_pos)
+
     def settle(self, tol: float, speed: float | None = None) -> bool:
         """If nothing holds the tissue and every particle is within ``tol`` of rest and slower than ``speed``
         (default: ``tol`` per second), put them exactly at rest (vertices back to their rest positions) and

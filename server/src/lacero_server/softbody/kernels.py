@@ -632,3 +632,29 @@ def blend(nvert, rest_v, vm_part, vm_n, vm_w, p_pos, p_rest, out_pos):
         out_pos[v, 0] = x0
         out_pos[v, 1] = x1
         out_pos[v, 2] = x2
+
+
+@njit(cache=True, nogil=True)
+def follow_rest(nvert, new_rest, rest_v, plist, plen, p_high, p_alive, p_rest, p_pos):
+    """The rest shape moved (an animation posed it): every vertex takes its new rest position and every live
+    particle its members' new rest centroid, its position moving by as much, so its deformation rides along."""
+    for v in range(nvert):
+        for a in range(3):
+            rest_v[v, a] = new_rest[v, a]
+    for p in range(p_high):
+        if not p_alive[p] or plen[p] == 0:
+            continue
+        c0 = c1 = c2 = 0.0
+        for j in range(plen[p]):
+            v = plist[p, j]
+            c0 += rest_v[v, 0]
+            c1 += rest_v[v, 1]
+            c2 += rest_v[v, 2]
+        k = plen[p]
+        d0, d1, d2 = c0 / k - p_rest[p, 0], c1 / k - p_rest[p, 1], c2 / k - p_rest[p, 2]
+        p_rest[p, 0] += d0
+        p_rest[p, 1] += d1
+        p_rest[p, 2] += d2
+        p_pos[p, 0] += d0
+        p_pos[p, 1] += d1
+        p_pos[p, 2] += d2

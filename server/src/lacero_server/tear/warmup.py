@@ -41,4 +41,32 @@ def warm_up() -> float:
         engine.rebuild_grid()
     vertex_total(np.arange(len(pos)), pos.astype(np.float32))
     face_total(np.arange(len(faces)), faces.astype(np.uint32))
+    _warm_skinning(pos, faces)
     return (time.perf_counter() - t0) * 1e3
+
+
+def _warm_skinning(pos, faces) -> None:
+    """Pose and skin the tiny slab as a two-joint skinned model with one clip of every interpolation."""
+    from ..skin.animated import SkinnedTissue
+    from ..skin.gltf import Channel, Clip, SkinnedModel
+    from ..softbody.body import SoftBody
+
+    n = len(pos)
+    joints = np.zeros((n, 4), np.int32)
+    joints[:, 1] = 1
+    weights = np.zeros((n, 4))
+    weights[:, 0], weights[:, 1] = 0.75, 0.25
+    trs = np.array([[0, 0, 0, 0, 0, 0, 1, 1, 1, 1], [0.01, 0, 0, 0, 0, 0, 1, 1, 1, 1]], float)
+    times = np.array([0.0, 1.0])
+    clip = Clip("warm-up", [Channel(1, "translation", "LINEAR", times, np.zeros((2, 3))),
+                            Channel(1, "rotation", "LINEAR", times, np.array([[0, 0, 0, 1.0], [0, 0, 0.1, 1.0]])),
+                            Channel(0, "scale", "STEP", times, np.ones((2, 3))),
+                            Channel(0, "translation", "CUBICSPLINE", times, np.zeros((2, 3, 3)))])
+    model = SkinnedModel(None, pos, faces, joints, weights, np.array([0, 1]), np.repeat(np.eye(4)[None], 2, 0),
+                         ["root", "child"], np.array([-1, 0]), trs, {}, [clip], mesh_node=0,
+                         face_part=np.zeros(len(faces), np.int64))
+    corner = {"joints": joints[faces].astype(np.int64), "weights": weights[faces]}
+    mesh = TissueMesh(pos, faces, corner)
+    skinned = SkinnedTissue(model, mesh, np.eye(4))
+    soft = SoftBody(mesh)
+    soft.follow_rest(skinned.pose_at(0.5))
