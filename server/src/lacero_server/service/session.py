@@ -103,6 +103,7 @@ class Session:
         self.blades: dict[str, float] = {}
         self.last_activity = time.monotonic()
         self.seq = 0
+        self._next_tick = time.perf_counter()
         self._build()
         self._queue: queue.Queue = queue.Queue()
         self._thread = threading.Thread(target=self._run, name=f"session-{session_id}", daemon=True)
