@@ -277,8 +277,10 @@ def test_new_vertices_interpolate_attributes_like_their_positions():
     assert np.allclose(np.linalg.norm(n, axis=-1), 1.0)
 
 
-def test_skin_weights_keep_four_largest_and_sum_to_one():
-    from lacero_server.mesh.tissue import _interpolate_skin
+@pytest.mark.parametrize("which", ["kernel", "reference"])
+def test_skin_weights_keep_four_largest_and_sum_to_one(which):
+    from lacero_server.mesh.tissue import interpolate_skin, interpolate_skin_reference
+    _interpolate_skin = interpolate_skin if which == "kernel" else interpolate_skin_reference
     rng = np.random.default_rng(3)
     m = 50
     joints = rng.integers(0, 8, size=(m, 3, 4))

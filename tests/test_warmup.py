@@ -7,6 +7,7 @@ from lacero_protocol.messages import Pose
 from lacero_server.service import digest, frames
 from lacero_server.service.server import default_tissue
 from lacero_server.service.session import Session, SessionLimits
+from lacero_server.mesh import tissue
 from lacero_server.skin import pose
 from lacero_server.softbody import kernels as soft_kernels
 from lacero_server.softbody import particles
@@ -17,7 +18,8 @@ from lacero_sim import gestures
 ENTRY_POINTS = (digest.term_sum, kernels.plan_step, grid.grid_insert, grid.grid_query,
                 blade.pieces_kernel, particles.decompose_kernel,
                 soft_kernels.update_pairs, soft_kernels.tear_update, soft_kernels.physics_step, soft_kernels.blend,
-                frames.moved_vertices, pose.pose_kernel, pose.skin_kernel, soft_kernels.follow_rest)
+                frames.moved_vertices, pose.pose_kernel, pose.skin_kernel, soft_kernels.follow_rest,
+                tissue.skin_kernel, pose.max_distance)
 
 
 def test_a_session_after_warm_up_compiles_nothing_new():

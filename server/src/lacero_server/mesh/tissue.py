@@ -11,6 +11,7 @@ with the record's barycentric coordinates. Every change bumps ``version``.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from lacero_protocol.change import ChangeRecord, apply_topology
 
@@ -184,12 +185,70 @@ def interpolate_corner_attributes(corner_attr: dict, face_root: np.ndarray, face
             val = np.divide(val, norm, out=np.zeros_like(val), where=norm > 0)
         out[name] = val.astype(arr.dtype)
     if SKIN_JOINTS in corner_attr and SKIN_WEIGHTS in corner_attr:
-        out[SKIN_JOINTS], out[SKIN_WEIGHTS] = _interpolate_skin(
+        out[SKIN_JOINTS], out[SKIN_WEIGHTS] = interpolate_skin(
             corner_attr[SKIN_JOINTS][face_root], corner_attr[SKIN_WEIGHTS][face_root], face_bary)
     return out
 
 
-def _interpolate_skin(joints, weights, bary):
+def interpolate_skin(joints, weights, bary):
+    """Blend skin influences of the 3 root corners, merge equal joints, keep the 4 largest, renormalise.
+
+    joints, weights: (m, 3, 4); bary: (m, 3, 3). Returns joints (m, 3, 4) and weights (m, 3, 4). The numba
+    kernel :func:`skin_kernel` does it; :func:`interpolate_skin_reference` is its plain numpy twin."""
+    m = len(bary)
+    out_j = np.zeros((m, 3, 4), np.int64)
+    out_w = np.zeros((m, 3, 4))
+    skin_kernel(np.ascontiguousarray(joints, np.int64), np.ascontiguousarray(weights, np.float64),
+                np.ascontiguousarray(bary, np.float64), out_j, out_w)
+    return out_j.astype(joints.dtype), out_w.astype(weights.dtype)
+
+
+@njit(cache=True, nogil=True)
+def skin_kernel(joints, weights, bary, out_j, out_w):
+    """For every written corner: the root corners' influences weighted by its barycentric coordinates, equal
+    joints merged (first occurrence keeps the place), the 4 largest kept (ties: the earlier), renormalised."""
+    cj = np.empty(12, np.int64)
+    cw = np.empty(12)
+    for f in range(bary.shape[0]):
+        for c in range(3):
+            n = 0
+            for r in range(3):
+                b = bary[f, c, r]
+                for k in range(4):
+                    w = b * weights[f, r, k]
+                    j = joints[f, r, k]
+                    found = -1
+                    for q in range(n):
+                        if cj[q] == j:
+                            found = q
+                            break
+                    if found >= 0:
+                        cw[found] += w
+                    else:
+                        cj[n] = j
+                        cw[n] = w
+                        n += 1
+            total = 0.0
+            for k in range(4):
+                best = -1
+                for q in range(n):
+                    if cw[q] >= 0.0 and (best < 0 or cw[q] > cw[best]):
+                        best = q
+                if best < 0 or cw[best] <= 0.0:
+                    out_j[f, c, k] = 0
+                    out_w[f, c, k] = 0.0
+                    continue
+                out_j[f, c, k] = cj[best]
+                out_w[f, c, k] = cw[best]
+                total += cw[best]
+                cw[best] = -1.0
+            for k in range(4):
+                out_w[f, c, k] = out_w[f, c, k] / total if total > 0 else 0.0
+                if out_w[f, c, k] == 0.0:
+                    out_j[f, c, k] = 0
+
+
+def interpolate_skin_reference(joints, weights, bary):
     """Blend skin influences of the 3 root corners, merge equal joints, keep the 4 largest, renormalise.
 
     joints, weights: (m, 3, 4); bary: (m, 3, 3). Returns joints (m, 3, 4) and weights (m, 3, 4).

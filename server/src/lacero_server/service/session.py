@@ -123,7 +123,7 @@ class Session:
         if self._skin is not None:
             from ..skin.animated import SkinnedTissue
             self.skinned = SkinnedTissue(self._skin[0], self.mesh, self._skin[1])
-        self._grid_stale = False  # the animation moved the tissue since the tear engine's grid was built
+
         self.frames = FrameEncoder(lo, hi, self.mesh.vertex_pos[: self.mesh.vertex_count])
         self.grabbers: dict[str, np.ndarray] = {}  # client -> tool position (mesh frame) while it holds
         self.probes: dict[str, tuple[np.ndarray, float]] = {}  # client -> (centre, radius) while active
@@ -221,12 +221,13 @@ class Session:
                 self.skinned.advance(dt)
             soft.follow_rest(self.skinned.pose_at(self.skinned.state.time))
             self._pose_pending = False
-            self._grid_stale = True
         vmax = soft.step(dt, self.grabbers, self._spheres())
-        self.engine.grid_slack = 2.0 * soft.drift  # faces entered since the rebuild may have moved twice as far
-        if soft.drift > 0.5 * self.engine.grid.cell:
-            self.engine.rebuild_grid()
-            soft.mark_grid()
+        # how far any vertex may be from where its faces were entered in the tear engine's grid: the soft
+        # body's displacements and the animation's, twice (faces entered since the rebuild moved too)
+        drift = soft.drift + (self.skinned.drift if self.skinned is not None else 0.0)
+        self.engine.grid_slack = 2.0 * drift
+        if drift > 0.5 * self.engine.grid.cell and self.skinned is None:
+            self._rebuild_grid()
         self._send_frame()
         if self.grabbers or self.probes or playing or vmax > SLEEP_SPEED_FRACTION * self._size:
             self._slow_steps = 0
@@ -237,6 +238,12 @@ class Session:
                 soft.settle(1e-3 * self._size, SLEEP_SPEED_FRACTION * self._size)
             self._send_frame(final=True)  # what is left below the frame threshold, so mirrors end exact
             self.awake = False
+
+    def _rebuild_grid(self) -> None:
+        self.engine.rebuild_grid()
+        self.soft.mark_grid()
+        if self.skinned is not None:
+            self.skinned.mark_grid()
 
     def _send_frame(self, final: bool = False) -> None:
         m = self.mesh
@@ -294,10 +301,10 @@ class Session:
         else:
             q_mesh = pose.q if self._identity else _quat_mul(self._qinv, np.asarray(pose.q, np.float64))
             tip, end = blade_segment(p_mesh, q_mesh, self.blades.get(pose.client, self.blade_length))
-            if self._grid_stale:  # the animation moved the tissue: index its faces where they are now
-                self.engine.rebuild_grid()
-                self.soft.mark_grid()
-                self._grid_stale = False
+            if self.engine.grid_slack > 4.0 * self.engine.grid.cell:
+                # the tissue moved far (an animation, a long pull): index its faces where they are now, once,
+                # just before it is torn (a walking model would otherwise be re-indexed every step)
+                self._rebuild_grid()
             result = self.engine.step(BladeSample(tip, end, True), key=pose.client)
             record = result.record
             err = None

@@ -18,7 +18,7 @@ from lacero_protocol.change import ChangeRecord
 
 from ..mesh.tissue import SKIN_JOINTS, SKIN_WEIGHTS, TissueMesh
 from .gltf import SkinnedModel
-from .pose import Skeleton, skin_kernel
+from .pose import Skeleton, max_distance, skin_kernel
 
 
 @dataclass
@@ -49,6 +49,9 @@ class SkinnedTissue:
         self._influences_from_corners(np.arange(n))
         self.state = ClipState(playing=False)
         self._posed = np.zeros((cap, 3))
+        self._posed[:n] = mesh.vertex_pos[:n]
+        self._marked = self._posed.copy()  # the pose when the tear engine's grid was last built
+        self.drift = 0.0  # how far the pose has moved any vertex since
 
     @property
     def clip_names(self) -> list[str]:
@@ -59,7 +62,7 @@ class SkinnedTissue:
         return self.model.clips[self.state.clip].duration if self.model.clips else 0.0
 
     def _grow(self, cap: int) -> None:
-        for name in ("rest", "joints", "weights", "_posed"):
+        for name in ("rest", "joints", "weights", "_posed", "_marked"):
             old = getattr(self, name)
             if len(old) < cap:
                 new = np.zeros((cap,) + old.shape[1:], old.dtype)
@@ -98,6 +101,7 @@ class SkinnedTissue:
                     continue
                 done[k] = True
                 self.rest[v] = record.face_bary[i, c] @ self.rest[root_corners[i]]
+                self._posed[v] = self._marked[v] = self.mesh.vertex_pos[v]  # entered in the grid where it is
         self._influences_from_corners(record.vertex_ids)
 
     def pose_at(self, t: float) -> np.ndarray:
@@ -107,7 +111,15 @@ class SkinnedTissue:
         clip = self.state.clip if self.model.clips else None
         mats = self.skeleton.pose(clip, t)
         skin_kernel(self.rest[:n], self.joints[:n], self.weights[:n], mats, self._posed[:n])
+        self.drift = max(self.drift, max_distance(self._posed, self._marked, n))
         return self._posed[:n]
+
+    def mark_grid(self) -> None:
+        """The tear engine's grid was built from the current pose: measure drift from here."""
+        n = self.mesh.vertex_count
+        self._grow(self.mesh.vertex_capacity)
+        self._marked[:n] = self._posed[:n]
+        self.drift = 0.0
 
     def advance(self, dt: float) -> bool:
         """Move the clip player on by ``dt`` (if playing); returns whether the pose changed."""

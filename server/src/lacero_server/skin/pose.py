@@ -258,3 +258,17 @@ def skin_kernel(rest, joints, weights, mats, out):
         out[v, 0] = o0
         out[v, 1] = o1
         out[v, 2] = o2
+
+
+@njit(cache=True, nogil=True)
+def max_distance(a, b, n):
+    """Largest distance between rows [0, n) of a and b."""
+    m2 = 0.0
+    for v in range(n):
+        dx = a[v, 0] - b[v, 0]
+        dy = a[v, 1] - b[v, 1]
+        dz = a[v, 2] - b[v, 2]
+        d2 = dx * dx + dy * dy + dz * dz
+        if d2 > m2:
+            m2 = d2
+    return np.sqrt(m2)

@@ -112,18 +112,26 @@ class FaceGrid:
         self.rebuild(vertex_pos, face_vert, face_alive)
 
     def rebuild(self, vertex_pos, face_vert, face_alive) -> None:
+        """Enter every alive face afresh (reusing the tables when they are big enough: an animated tissue is
+        re-entered often)."""
         faces = np.flatnonzero(face_alive).astype(np.int32)
         nbuckets = max(1024, 1 << int(np.ceil(np.log2(max(2 * len(faces), 2)))))
-        self.head = np.full(nbuckets, -1, np.int64)
+        if getattr(self, "head", None) is not None and len(self.head) == nbuckets:
+            self.head.fill(-1)
+        else:
+            self.head = np.full(nbuckets, -1, np.int64)
         cap = max(4096, 16 * len(faces))
-        self.entry_face = np.empty(cap, np.int32)
-        self.entry_next = np.empty(cap, np.int64)
+        if getattr(self, "entry_face", None) is None or len(self.entry_face) < cap:
+            self.entry_face = np.empty(cap, np.int32)
+            self.entry_next = np.empty(cap, np.int64)
         self.nentries = 0
-        self.stamp = np.zeros(face_vert.shape[0], np.int64)
-        self._stamp_value = 0
+        if getattr(self, "stamp", None) is None or len(self.stamp) < face_vert.shape[0]:
+            self.stamp = np.zeros(face_vert.shape[0], np.int64)
+            self._stamp_value = 0
         n = grid_insert(vertex_pos, face_vert, faces, self.origin, self.inv_cell, self.head,
                         self.entry_face, self.entry_next, 0)
         if n < 0:  # very large faces relative to the cell: grow the pool and try once more
+            cap = len(self.entry_face)
             self.entry_face = np.empty(cap * 8, np.int32)
             self.entry_next = np.empty(cap * 8, np.int64)
             self.head[:] = -1

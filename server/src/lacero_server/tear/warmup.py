@@ -70,3 +70,9 @@ def _warm_skinning(pos, faces) -> None:
     skinned = SkinnedTissue(model, mesh, np.eye(4))
     soft = SoftBody(mesh)
     soft.follow_rest(skinned.pose_at(0.5))
+    engine = TearEngine(mesh)
+    for x in (-0.01, 0.0):  # a tear interpolates the skin influences of the new corners
+        tip = np.array([x, 0.001, -0.003])
+        r = engine.step(BladeSample(tip, tip + np.array([0.0, 0.0, 0.01]), True))
+        if not r.record.is_empty:
+            skinned.after_tear(r.record, r.root_corners)
