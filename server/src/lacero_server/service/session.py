@@ -226,7 +226,9 @@ class Session:
         # body's displacements and the animation's, twice (faces entered since the rebuild moved too)
         drift = soft.drift + (self.skinned.drift if self.skinned is not None else 0.0)
         self.engine.grid_slack = 2.0 * drift
-        if drift > 0.5 * self.engine.grid.cell and self.skinned is None:
+        if drift > 0.5 * self.engine.grid.cell and (self.skinned is None or self.engine.tearing):
+            # re-index now, between poses, so tear steps search a tight box; an animated tissue nobody is
+            # cutting is re-indexed only when a cut begins
             self._rebuild_grid()
         self._send_frame()
         if self.grabbers or self.probes or playing or vmax > SLEEP_SPEED_FRACTION * self._size:

@@ -120,6 +120,11 @@ class TearEngine:
 
     # -- public ----------------------------------------------------------------------------------------------
 
+    @property
+    def tearing(self) -> bool:
+        """Whether a stroke is under way (a blade's last sample was active)."""
+        return bool(self._strokes)
+
     def end_stroke(self, key=None) -> None:
         """End the stroke of blade ``key``: its next active sample starts a new stroke."""
         self._strokes.pop(key, None)
