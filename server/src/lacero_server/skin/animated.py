@@ -92,17 +92,19 @@ class SkinnedTissue:
         if not len(record.vertex_ids):
             return
         self._grow(self.mesh.vertex_capacity)
-        done = np.zeros(len(record.vertex_ids), bool)
         first = int(record.vertex_ids.min())
-        for i, corners in enumerate(record.face_vert):
-            for c, v in enumerate(corners):
-                k = int(v) - first
-                if k < 0 or k >= len(done) or done[k]:
-                    continue
-                done[k] = True
-                self.rest[v] = record.face_bary[i, c] @ self.rest[root_corners[i]]
-                self._posed[v] = self._marked[v] = self.mesh.vertex_pos[v]  # entered in the grid where it is
-        self._influences_from_corners(record.vertex_ids)
+        fv = record.face_vert.ravel()
+        rows = np.flatnonzero(fv >= first)
+        slots, pick = np.unique(fv[rows], return_index=True)  # each new vertex at its first corner
+        rows = rows[pick]
+        face, corner = rows // 3, rows % 3
+        bary = record.face_bary[face, corner]  # (k, 3) over the root face's corners
+        self.rest[slots] = np.einsum("kr,krx->kx", bary, self.rest[root_corners[face]])
+        written = record.face_ids[face]
+        m = self.mesh
+        self.joints[slots] = m.corner_attr[SKIN_JOINTS][written, corner].round().astype(np.int32)
+        self.weights[slots] = m.corner_attr[SKIN_WEIGHTS][written, corner]
+        self._posed[slots] = self._marked[slots] = m.vertex_pos[slots]  # entered in the grid where they are
 
     def pose_at(self, t: float) -> np.ndarray:
         """Posed positions (world frame) of every vertex slot at time ``t`` of the current clip."""
