@@ -203,8 +203,9 @@ def cmd_demo(args) -> int:
         "  soft body a second headset replays 'grab': it pinches the tissue 1 cm beside the incision, lifts it "
         "1.5 cm while pulling it 1 cm sideways, lets go;",
         f"            {soft['frames']} frames of moved vertices at 90 Hz (16-bit positions, mean "
-        f"{soft['frame_bytes']['mean']} B; the largest, {soft['frame_bytes']['max']} B, is the last: float32 "
-        f"positions of the resting shape), {soft['mismatches']} digest mismatches;",
+        f"{soft['frame_bytes']['mean']} B, largest {soft['frame_bytes']['max']} B; the last, "
+        f"{soft['frame_bytes']['last']} B, sends the resting shape exactly, as float32), "
+        f"{soft['mismatches']} digest mismatches;",
         "            "
         + ("it sprang back and came to rest exactly where it was (same digest as before the grab)"
            if soft["digest"] == report["digest"] else "it has NOT come back to its torn rest shape"),

@@ -165,7 +165,8 @@ def replay(client: LaceroClient, gesture: Gesture, mirror: Mirror, speed: float 
         "deltas": st.deltas,
         "frames": st.frames,
         "frame_bytes": {"mean": round(sum(st.frame_bytes) / len(st.frame_bytes)) if st.frame_bytes else 0,
-                        "max": max(st.frame_bytes) if st.frame_bytes else 0},
+                        "max": max(st.frame_bytes) if st.frame_bytes else 0,
+                        "last": st.frame_bytes[-1] if st.frame_bytes else 0},
         "came_to_rest": came_to_rest,  # no update for `quiet` s after the gesture (None: nothing moved it)
         "latency_ms": {"p50": round(nearest_rank(lat, 50), 3), "p99": round(nearest_rank(lat, 99), 3),
                        "max": round(max(lat), 3) if lat else 0.0},
