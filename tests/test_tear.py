@@ -418,3 +418,18 @@ def test_opening_pushes_the_lips_apart_with_a_taper_and_only_when_lips_were_kept
     server_like = TearEngine(TissueMesh(pos, faces))  # keeps no lips, so long sessions do not grow
     with pytest.raises(ValueError, match="record_lips"):
         server_like.open(0.001)
+
+
+@pytest.mark.parametrize("unit", [False, True])
+def test_corner_attribute_kernel_matches_its_reference(unit):
+    from lacero_server.mesh.tissue import corner_kernel, interpolate_linear_reference
+    rng = np.random.default_rng(5)
+    arr = rng.normal(size=(60, 3, 3))
+    root = rng.integers(0, 60, 45)
+    bary = rng.random((45, 3, 3))
+    bary /= bary.sum(-1, keepdims=True)
+    out = np.empty((45, 3, 3))
+    corner_kernel(arr, root, bary, unit, out)
+    np.testing.assert_allclose(out, interpolate_linear_reference(arr, root, bary, unit), atol=1e-15)
+    if unit:
+        np.testing.assert_allclose(np.linalg.norm(out, axis=-1), 1.0)

@@ -175,19 +175,48 @@ class TissueMesh:
 def interpolate_corner_attributes(corner_attr: dict, face_root: np.ndarray, face_bary: np.ndarray) -> dict:
     """Corner attributes of faces cut from ``face_root`` with corner coordinates ``face_bary`` (m, 3, 3)."""
     out = {}
+    root = np.ascontiguousarray(face_root, np.int64)
+    bary = np.ascontiguousarray(face_bary, np.float64)
     for name, arr in corner_attr.items():
         if name in (SKIN_JOINTS, SKIN_WEIGHTS):
             continue
-        src = arr[face_root].astype(np.float64)  # (m, 3 root corners, k)
-        val = np.einsum("mcr,mrk->mck", face_bary, src)
-        if name in UNIT_ATTRIBUTES:
-            norm = np.linalg.norm(val, axis=-1, keepdims=True)
-            val = np.divide(val, norm, out=np.zeros_like(val), where=norm > 0)
+        if arr.dtype == np.float64 and arr.flags.c_contiguous:
+            val = np.empty((len(root), 3, arr.shape[2]))
+            corner_kernel(arr, root, bary, name in UNIT_ATTRIBUTES, val)
+        else:
+            val = interpolate_linear_reference(arr, root, bary, name in UNIT_ATTRIBUTES)
         out[name] = val.astype(arr.dtype)
     if SKIN_JOINTS in corner_attr and SKIN_WEIGHTS in corner_attr:
         out[SKIN_JOINTS], out[SKIN_WEIGHTS] = interpolate_skin(
             corner_attr[SKIN_JOINTS][face_root], corner_attr[SKIN_WEIGHTS][face_root], face_bary)
     return out
+
+
+@njit(cache=True, nogil=True)
+def corner_kernel(arr, root, bary, unit, out):
+    """out[f, c] = sum_r bary[f, c, r] * arr[root[f], r] (then unit length when ``unit``)."""
+    k = arr.shape[2]
+    for f in range(root.shape[0]):
+        src = root[f]
+        for c in range(3):
+            norm = 0.0
+            for i in range(k):
+                v = bary[f, c, 0] * arr[src, 0, i] + bary[f, c, 1] * arr[src, 1, i] + bary[f, c, 2] * arr[src, 2, i]
+                out[f, c, i] = v
+                norm += v * v
+            if unit:
+                norm = np.sqrt(norm)
+                for i in range(k):
+                    out[f, c, i] = out[f, c, i] / norm if norm > 0 else 0.0
+
+
+def interpolate_linear_reference(arr, root, bary, unit: bool) -> np.ndarray:
+    """The plain numpy twin of :func:`corner_kernel`."""
+    val = np.einsum("mcr,mrk->mck", bary, arr[root].astype(np.float64))
+    if unit:
+        norm = np.linalg.norm(val, axis=-1, keepdims=True)
+        val = np.divide(val, norm, out=np.zeros_like(val), where=norm > 0)
+    return val
 
 
 def interpolate_skin(joints, weights, bary):
