@@ -113,3 +113,51 @@ def test_frames_while_walking_and_a_tear_while_it_walks(cesium):
         a = sk.pose_at(0.4).copy()
         sk.pose_at(1.7)
         np.testing.assert_array_equal(sk.pose_at(0.4), a)
+
+
+def test_choosing_between_clips(tmp_path, cesium):
+    """A model with two clips (the file's walk, and a copy named 'walk-twice' at double speed): play picks a
+    clip by name and starts it from its beginning; the reply lists both."""
+    import copy
+
+    import pygltflib
+
+    g = pygltflib.GLTF2().load(str(cesium))
+    twice = copy.deepcopy(g.animations[0])
+    twice.name = "walk-twice"
+    g.animations[0].name = "walk"
+    g.animations.append(twice)
+    # the copy's samplers keep the same key values but read a halved copy of the key times
+    times = {s.input for s in twice.samplers}
+    blob = bytearray(g.binary_blob())
+    remap = {}
+    for acc_index in sorted(times):
+        acc = g.accessors[acc_index]
+        view = g.bufferViews[acc.bufferView]
+        start = (view.byteOffset or 0) + (acc.byteOffset or 0)
+        t = np.frombuffer(bytes(blob[start: start + 4 * acc.count]), "<f4") / 2
+        blob += b"\0" * (-len(blob) % 4)
+        g.bufferViews.append(pygltflib.BufferView(buffer=0, byteOffset=len(blob), byteLength=4 * acc.count))
+        blob += t.astype("<f4").tobytes()
+        new = copy.deepcopy(acc)
+        new.bufferView, new.byteOffset = len(g.bufferViews) - 1, 0
+        new.min, new.max = [float(t.min())], [float(t.max())]
+        g.accessors.append(new)
+        remap[acc_index] = len(g.accessors) - 1
+    for s in twice.samplers:
+        s.input = remap[s.input]
+    g.buffers[0].byteLength = len(blob)
+    g.set_binary_blob(bytes(blob))
+    path = tmp_path / "two_clips.glb"
+    g.save_binary(str(path))
+    with running_server(tmp_path) as (srv, ep), client_session(ep) as z, lacero_client(z, "two", "hs") as c:
+        c.join(str(path), 0.0, 0.6, wait=10.0)
+        first = c.control("get_animation")
+        assert first.clips.split("\n") == ["walk", "walk-twice"] and first.clip == "walk"
+        c.control("seek", time=0.5)
+        other = c.control("play", clip="walk-twice")
+        assert other.clip == "walk-twice" and other.duration == pytest.approx(first.duration / 2)
+        assert other.time < 0.1  # another clip starts from its beginning
+        again = c.control("play", clip="walk-twice")
+        assert again.time >= other.time  # the same clip carries on
+        c.control("pause")

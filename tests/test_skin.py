@@ -285,3 +285,21 @@ def test_a_skinned_model_is_written_as_glb(tmp_path, capsys):
     code = main(["tear", str(src), str(_cut(tmp_path, **CUTS["RiggedSimple.glb"])), "--out", str(tmp_path / "x.obj")])
     assert code == 2 and "written as .glb" in capsys.readouterr().err
     assert not list(tmp_path.glob("x.*"))
+
+
+def test_a_gltf_with_its_buffer_in_a_bin_file_reads_and_tears_like_the_glb(tmp_path):
+    from lacero_server.cli import main
+
+    src = shared_model("rigged/CesiumMan.glb")
+    g = pygltflib.GLTF2().load(str(src))
+    (tmp_path / "man.bin").write_bytes(g.binary_blob())
+    g.buffers[0].uri = "man.bin"
+    gltf = tmp_path / "man.gltf"
+    gltf.write_text(g.to_json())
+    a, b = load_gltf(src), load_gltf(gltf)
+    for name in ("positions", "faces", "joints", "weights", "inverse_bind", "node_trs"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    out = tmp_path / "torn.glb"
+    assert main(["tear", str(gltf), str(_cut(tmp_path, **CUTS["CesiumMan.glb"])), "--out", str(out)]) == 0
+    torn = load_gltf(out)
+    assert len(torn.faces) > len(a.faces) and len(torn.clips[0].channels) == len(a.clips[0].channels)
