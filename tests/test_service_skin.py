@@ -44,6 +44,7 @@ def settle(replayer: Replayer, session, timeout: float = 15.0) -> None:
 def test_clip_player_controls(tmp_path, cesium):
     with running_server(cesium.parent) as (srv, ep), client_session(ep) as z, lacero_client(z, "walk", "hs") as c:
         c.join(str(cesium), 0.0, 0.6, wait=10.0)
+        initial = c.snapshot()
         first = c.control("get_animation")
         assert isinstance(first, Animation)
         assert (first.clips, first.time, first.playing, first.loop) == (first.clip, 0.0, False, True)
@@ -62,6 +63,15 @@ def test_clip_player_controls(tmp_path, cesium):
         c.control("play")
         wait_for(lambda: not srv.sessions["walk"].skinned.state.playing, 5, "the clip to end")
         assert c.control("get_animation").time == pytest.approx(2.0)
+        # a reset puts the model back in its rest pose, its clip player paused at the start
+        c.control("play")
+        c.control("reset")
+        after = c.control("get_animation")
+        assert (after.playing, after.time) == (False, 0.0)
+        session = srv.sessions["walk"]
+        wait_for(lambda: not session.awake, 10, "the reset tissue to rest")
+        wait_idle(session)
+        np.testing.assert_array_equal(c.snapshot().positions, initial.positions)  # the rest pose, bit for bit
     with running_server(tmp_path) as (srv, ep), client_session(ep) as z, lacero_client(z, "flat", "hs") as c:
         c.join(None, 0.0, 0.02, wait=10.0)
         err = pytest.raises(ServerError, c.control, "play").value.error
