@@ -123,7 +123,6 @@ class Session:
         if self._skin is not None:
             from ..skin.animated import SkinnedTissue
             self.skinned = SkinnedTissue(self._skin[0], self.mesh, self._skin[1])
-
         self.frames = FrameEncoder(lo, hi, self.mesh.vertex_pos[: self.mesh.vertex_count])
         self.grabbers: dict[str, np.ndarray] = {}  # client -> tool position (mesh frame) while it holds
         self.probes: dict[str, tuple[np.ndarray, float]] = {}  # client -> (centre, radius) while active
