@@ -37,6 +37,21 @@ def summary(values) -> dict:
     }
 
 
+def dispatcher_signatures() -> int:
+    """Total compiled signatures over every numba dispatcher in lacero_server's modules (a figure timed after
+    warm-up must not have compiled anything)."""
+    from numba.core.registry import CPUDispatcher
+
+    total = 0
+    for name, mod in list(sys.modules.items()):
+        if not name.startswith("lacero_server") or mod is None:
+            continue
+        for obj in vars(mod).values():
+            if isinstance(obj, CPUDispatcher):
+                total += len(obj.signatures)
+    return total
+
+
 def cpu_model() -> str:
     try:
         with open("/proc/cpuinfo", encoding="utf-8") as fh:

@@ -104,20 +104,6 @@ def ms_since(t0: float) -> float:
     return (time.perf_counter() - t0) * 1e3
 
 
-def dispatcher_signatures() -> int:
-    """Total compiled signatures over every numba dispatcher in lacero_server's modules."""
-    from numba.core.registry import CPUDispatcher
-
-    total = 0
-    for name, mod in list(sys.modules.items()):
-        if not name.startswith("lacero_server") or mod is None:
-            continue
-        for obj in vars(mod).values():
-            if isinstance(obj, CPUDispatcher):
-                total += len(obj.signatures)
-    return total
-
-
 def git_state() -> dict:
     """The commit measured and the files changed on top of it (the figures are of the working tree)."""
     import subprocess
@@ -722,7 +708,7 @@ def main(argv=None) -> int:
     res["in_process_warm_up_ms"] = round(warm_up(), 1)
     sources, skipped = load_sources(common.MODELS)
     res["skipped"] = skipped
-    sig0 = dispatcher_signatures()
+    sig0 = common.dispatcher_signatures()
     # untimed passes of everything, so that any signature warm_up() does not cover is compiled now
     if sources:
         from lacero_server.softbody import particles
@@ -736,8 +722,8 @@ def main(argv=None) -> int:
         for m, d in PHYSICS_CASES:
             if m in sources:
                 physics_case(sources[m], d)
-    res["signatures_compiled_after_warm_up"] = dispatcher_signatures() - sig0
-    sig1 = dispatcher_signatures()
+    res["signatures_compiled_after_warm_up"] = common.dispatcher_signatures() - sig0
+    sig1 = common.dispatcher_signatures()
 
     if sources:
         print("decomposition ...", flush=True)
@@ -753,7 +739,7 @@ def main(argv=None) -> int:
     if "bunny_3365" in sources:
         print("frames ...", flush=True)
         res["frames"] = frames_case(sources["bunny_3365"])
-    res["compiles_during_timing"] = dispatcher_signatures() - sig1
+    res["compiles_during_timing"] = common.dispatcher_signatures() - sig1
 
     rows, checks = build_table(res)
     res["targets"] = TARGETS

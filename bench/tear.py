@@ -122,23 +122,6 @@ def tip_travel(g: Gesture) -> list[float]:
     return [math.dist(a.p, b.p) for a, b in zip(act, act[1:])]
 
 
-# -- numba compile watch ------------------------------------------------------------------------------------
-
-
-def dispatcher_signatures() -> int:
-    """Total compiled signatures over every numba dispatcher in lacero_server's modules."""
-    from numba.core.registry import CPUDispatcher
-
-    total = 0
-    for name, mod in list(sys.modules.items()):
-        if not name.startswith("lacero_server") or mod is None:
-            continue
-        for obj in vars(mod).values():
-            if isinstance(obj, CPUDispatcher):
-                total += len(obj.signatures)
-    return total
-
-
 # -- timing -------------------------------------------------------------------------------------------------
 
 
@@ -569,7 +552,7 @@ def main(argv=None) -> int:
     from lacero_server.tear.warmup import warm_up
 
     res["in_process_warm_up_ms"] = round(warm_up(), 1)
-    sig0 = dispatcher_signatures()
+    sig0 = common.dispatcher_signatures()
 
     models = common.MODELS
     skipped = []
@@ -598,8 +581,8 @@ def main(argv=None) -> int:
     pos, faces = slab()
     slab_src = MeshSource("slab", pos, faces)
     tear_gesture(slab_src.fresh(), demo_gesture(), SLAB_WIDTH)
-    res["signatures_compiled_after_warm_up"] = dispatcher_signatures() - sig0
-    sig1 = dispatcher_signatures()
+    res["signatures_compiled_after_warm_up"] = common.dispatcher_signatures() - sig0
+    sig1 = common.dispatcher_signatures()
 
     # Every case is measured in rounds, one repetition of each per round, so that a change in the machine's
     # load during the run hits all of them alike and the ratios between them stay meaningful.
@@ -623,7 +606,7 @@ def main(argv=None) -> int:
         if slicer:
             slicer.run(per_round_slice)
         timed_run(slab_t, slab_src, demo_gesture(), SLAB_WIDTH)
-    res["compiles_during_timing"] = dispatcher_signatures() - sig1
+    res["compiles_during_timing"] = common.dispatcher_signatures() - sig1
 
     for name in sources:
         src = sources[name]
