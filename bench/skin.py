@@ -114,23 +114,17 @@ def walking_session(path: Path, res: dict) -> dict:
     import math
 
     from lacero_protocol.messages import Frame, Pose, decode
-    from lacero_server.mesh.tissue import TissueMesh
     from lacero_server.service.session import Session, SessionLimits
     from lacero_server.skin.glbio import load_skinned
     from lacero_server.tear.warmup import warm_up
 
     warm_up()
-    loaded = load_skinned(path)
-    m = loaded.mesh
-    faces = m.alive_faces()
-    pos, fv = m.vertex_pos[: m.vertex_count].copy(), m.face_vert[faces].copy()
-    corner = {k: v[faces].copy() for k, v in m.corner_attr.items() if k != "part"}
+    make, skin = load_skinned(path).session_parts()
     q = (math.sin(math.pi / 4), 0.0, 0.0, math.cos(math.pi / 4))
     out = {}
     for case in ("walking", "still"):
         sent = []
-        s = Session(case, lambda: TissueMesh(pos, fv, corner), 0.0, 0.6, sent.append, SessionLimits(),
-                    skin=(loaded.model, loaded.placement))
+        s = Session(case, make, 0.0, 0.6, sent.append, SessionLimits(), skin=skin)
         s.stop()
         s.join_worker()
         if case == "walking":

@@ -52,19 +52,13 @@ def test_a_session_after_warm_up_compiles_nothing_new():
 def test_a_skinned_session_after_warm_up_compiles_nothing_new():
     import math
 
-    from lacero_server.mesh.tissue import TissueMesh
     from lacero_server.skin.glbio import load_skinned
     from meshcheck import shared_model
 
-    loaded = load_skinned(shared_model("rigged/CesiumMan.glb"))
+    make, skin = load_skinned(shared_model("rigged/CesiumMan.glb")).session_parts()
     warm_up()
     before = {f.__name__: len(f.signatures) for f in ENTRY_POINTS}
-    m = loaded.mesh
-    faces = m.alive_faces()
-    pos, fv = m.vertex_pos[: m.vertex_count].copy(), m.face_vert[faces].copy()
-    corner = {k: v[faces].copy() for k, v in m.corner_attr.items() if k != "part"}
-    s = Session("skin", lambda: TissueMesh(pos, fv, corner), 0.0, 0.6, lambda b: None, SessionLimits(),
-                skin=(loaded.model, loaded.placement))
+    s = Session("skin", make, 0.0, 0.6, lambda b: None, SessionLimits(), skin=skin)
     try:
         s.submit(lambda: s.animate("play"))
         q = (math.sin(math.pi / 4), 0.0, 0.0, math.cos(math.pi / 4))

@@ -155,6 +155,14 @@ class TissueMesh:
     def alive_faces(self) -> np.ndarray:
         return np.flatnonzero(self.face_alive[: self.face_high]).astype(np.int32)
 
+    def maker(self, keep=None):
+        """A function that makes a fresh TissueMesh of this mesh as it is now (vertex slots, live faces, and the
+        corner attributes named in ``keep``; None keeps them all): a session's tissue, made again on reset."""
+        faces = self.alive_faces()
+        pos, fv = self.vertex_pos[: self.vertex_count].copy(), self.face_vert[faces].copy()
+        corner = {k: v[faces].copy() for k, v in self.corner_attr.items() if keep is None or k in keep}
+        return lambda: TissueMesh(pos, fv, corner)
+
     def compact(self):
         """Positions, faces and corner attributes of the live mesh, with vertices renumbered densely.
 

@@ -210,21 +210,13 @@ class Server:
                 loaded = load_skinned(path)
             except MeshError as exc:
                 raise ValueError(str(exc)) from None
-            m = loaded.mesh
-            faces = m.alive_faces()
-            pos, fv = m.vertex_pos[: m.vertex_count].copy(), m.face_vert[faces].copy()
-            corner = {k: v[faces].copy() for k, v in m.corner_attr.items() if k != "part"}
-            return (lambda: TissueMesh(pos, fv, corner)), (loaded.model, loaded.placement)
+            return loaded.session_parts()
         try:
             loaded = load_mesh(path)
         except MeshError as exc:
             raise ValueError(str(exc)) from None
-        m = loaded.mesh
-        faces = m.alive_faces()
-        pos, fv = m.vertex_pos[: m.vertex_count].copy(), m.face_vert[faces].copy()
         # the corner attributes a client draws with; a scene's node bookkeeping stays with the file
-        corner = {k: v[faces].copy() for k, v in m.corner_attr.items() if k in ("uv", "normal")}
-        return (lambda: TissueMesh(pos, fv, corner)), None
+        return loaded.mesh.maker(("uv", "normal")), None
 
     def _control(self, query, session: Session, msg: Control) -> None:
         key = str(query.key_expr)

@@ -38,6 +38,12 @@ class LoadedSkinned:
     path: Path
     placement: np.ndarray  # 4x4: the mesh node's world transform at rest (mesh frame -> world frame)
 
+    def session_parts(self):
+        """What a session is made of: a maker of the tissue mesh (every corner attribute but the primitive
+        bookkeeping) and the skin (model, placement)."""
+        keep = [k for k in self.mesh.corner_attr if k != PART]
+        return self.mesh.maker(keep), (self.model, self.placement)
+
 
 def is_skinned(path: str | Path) -> bool:
     """Whether a glTF/glb file has a node with both a mesh and a skin (False for anything unreadable)."""
