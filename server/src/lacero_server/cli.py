@@ -85,7 +85,7 @@ def cmd_tear(args) -> int:
 
     from .mesh.io import MeshError, load_mesh, save_mesh, write_atomic
     from .offline import tear_gesture
-    from .skin.glbio import is_skinned, load_skinned, save_skinned
+    from .skin.glbio import load_skinned, save_skinned, skinned_document
     from .tear.warmup import warm_up
 
     try:
@@ -100,10 +100,11 @@ def cmd_tear(args) -> int:
         if gesture.tool.kind != "scalpel":
             raise GestureError(f"{args.gesture}:1: offline tearing needs a scalpel gesture, "
                                f"got tool kind {gesture.tool.kind!r}")
-        skinned = args.mesh.suffix.lower() in (".glb", ".gltf") and args.mesh.is_file() and is_skinned(args.mesh)
+        document = skinned_document(args.mesh)
+        skinned = document is not None
         if skinned and suffix != "glb":
             raise ValueError(f"{args.out}: {args.mesh} is a skinned model, which is written as .glb")
-        loaded = load_skinned(args.mesh) if skinned else load_mesh(args.mesh)
+        loaded = load_skinned(args.mesh, document) if skinned else load_mesh(args.mesh)
     except (GestureError, MeshError, ValueError) as exc:
         print(f"lacero-server tear: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

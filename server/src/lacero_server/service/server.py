@@ -203,11 +203,12 @@ class Server:
         if name is None:
             return default_tissue, None
         from ..mesh.io import MeshError, load_mesh
-        from ..skin.glbio import is_skinned, load_skinned
+        from ..skin.glbio import load_skinned, skinned_document
         path = self.resolve_mesh(name)
-        if path.suffix.lower() in (".glb", ".gltf") and is_skinned(path):
+        document = skinned_document(path)
+        if document is not None:
             try:
-                loaded = load_skinned(path)
+                loaded = load_skinned(path, document)
             except MeshError as exc:
                 raise ValueError(str(exc)) from None
             return loaded.session_parts()

@@ -24,7 +24,7 @@ import numpy as np
 
 from ..mesh.io import MeshError, _unweld, weld
 from ..mesh.tissue import SKIN_JOINTS, SKIN_WEIGHTS, TissueMesh
-from .gltf import SkinnedModel, load_gltf
+from .gltf import SkinnedModel, has_skin, load_gltf, read_document
 from .pose import Skeleton
 
 PART = "part"
@@ -45,19 +45,21 @@ class LoadedSkinned:
         return self.mesh.maker(keep), (self.model, self.placement)
 
 
-def is_skinned(path: str | Path) -> bool:
-    """Whether a glTF/glb file has a node with both a mesh and a skin (False for anything unreadable)."""
-    import pygltflib
-
+def skinned_document(path: str | Path):
+    """The parsed document of a glTF/glb file with a skinned mesh, or None (not glTF, unreadable, or without a
+    skin: the caller's ordinary mesh reader then says what it makes of the file)."""
+    if Path(path).suffix.lower() not in (".glb", ".gltf"):
+        return None
     try:
-        g = pygltflib.GLTF2().load(str(path))
-    except Exception:  # not a glTF file at all: the caller's ordinary reader will say what is wrong
-        return False
-    return g is not None and any(n.mesh is not None and n.skin is not None for n in g.nodes or [])
+        doc = read_document(path)
+    except MeshError:
+        return None
+    return doc if has_skin(doc) else None
 
 
-def load_skinned(path: str | Path) -> LoadedSkinned:
-    model = load_gltf(path)
+def load_skinned(path: str | Path, document=None) -> LoadedSkinned:
+    """A skinned file as a TissueMesh in the world frame (``document``: the file already parsed)."""
+    model = load_gltf(path, document)
     sk = Skeleton(model)
     sk.pose(None, 0.0)
     w = sk.world(model.mesh_node).copy()
@@ -104,8 +106,7 @@ def save_skinned(loaded: LoadedSkinned, mesh: TissueMesh, out: str | Path) -> No
     out = Path(out)
     if out.suffix.lower() != ".glb":
         raise MeshError(f"{out}: a skinned model is written as .glb")
-    gltf = pygltflib.GLTF2().load(str(loaded.path))
-    gltf = copy.deepcopy(gltf)
+    gltf = copy.deepcopy(loaded.model.document)
     blob = _blob_and_views(gltf, loaded.path)
     vpos, fvert, corner, _ = mesh.compact()
     part = corner.pop(PART)[:, 0, 0].round().astype(np.int64)

@@ -70,6 +70,7 @@ class SkinnedModel:
     clips: list[Clip] = field(default_factory=list)
     mesh_node: int = -1  # the skinned mesh's node (its transform places the rest mesh in the scene)
     face_part: np.ndarray | None = None  # (m,) the index of the primitive each face came from
+    document: object = None  # the parsed file (pygltflib GLTF2), for writing it back
     corner: dict[str, np.ndarray] = field(default_factory=dict)  # per face corner: uv (m, 3, 2), normal (m, 3, 3)
 
 
@@ -171,8 +172,8 @@ def _local_matrix(node) -> tuple[np.ndarray | None, np.ndarray]:
     return None, trs
 
 
-def load_gltf(path: str | Path) -> SkinnedModel:
-    """Read a skinned glTF/glb file. MeshError (one line naming the file and what is wrong) for anything else."""
+def read_document(path: str | Path):
+    """The parsed glTF document of a glTF/glb file (pygltflib's GLTF2); MeshError naming the file otherwise."""
     import pygltflib
 
     path = Path(path)
@@ -184,6 +185,20 @@ def load_gltf(path: str | Path) -> SkinnedModel:
         raise MeshError(f"{path}: not a readable glTF file ({type(exc).__name__})") from None
     if gltf is None:
         raise MeshError(f"{path}: not a readable glTF file")
+    return gltf
+
+
+def has_skin(gltf) -> bool:
+    """Whether a parsed document has a node with both a mesh and a skin."""
+    return any(n.mesh is not None and n.skin is not None for n in gltf.nodes or [])
+
+
+def load_gltf(path: str | Path, gltf=None) -> SkinnedModel:
+    """Read a skinned glTF/glb file (``gltf``: its document, when already parsed). MeshError (one line naming
+    the file and what is wrong) for anything else."""
+    path = Path(path)
+    if gltf is None:
+        gltf = read_document(path)
     acc = _Accessors(gltf, path)
     nodes = gltf.nodes or []
     skinned = [i for i, n in enumerate(nodes) if n.mesh is not None and n.skin is not None]
@@ -273,7 +288,7 @@ def load_gltf(path: str | Path) -> SkinnedModel:
     model = SkinnedModel(path, np.concatenate(pos_parts), np.concatenate(face_parts), np.concatenate(joint_parts),
                          weights / total, joint_nodes, inverse_bind, [nodes[i].name or f"node{i}" for i in order],
                          node_parent, node_trs, node_matrix, mesh_node=int(rank[mesh_node]),
-                         face_part=np.concatenate(part_parts), corner=corner)
+                         face_part=np.concatenate(part_parts), corner=corner, document=gltf)
     # the clips
     for ai, anim in enumerate(gltf.animations or []):
         channels = []
