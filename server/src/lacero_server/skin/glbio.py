@@ -22,12 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..mesh.io import MeshError, _unweld, weld
+from ..mesh.io import PART, MeshError, _unweld, weld
 from ..mesh.tissue import SKIN_JOINTS, SKIN_WEIGHTS, TissueMesh
 from .gltf import SkinnedModel, has_skin, load_gltf, read_document
 from .pose import Skeleton
 
-PART = "part"
 _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
 
 
