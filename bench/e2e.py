@@ -366,7 +366,7 @@ def git_state() -> dict:
     """HEAD and the paths changed in the working tree (read only), since the tree may change between runs."""
     def git(*a):
         r = subprocess.run(["git", *a], cwd=str(common.REPO), capture_output=True, text=True, timeout=10)
-        return r.stdout.strip() if r.returncode == 0 else None
+        return r.stdout.rstrip() if r.returncode == 0 else None  # (porcelain lines start with a space)
     try:
         status = git("status", "--porcelain")
         return {"head": git("rev-parse", "--short", "HEAD"),
@@ -399,6 +399,7 @@ def breakdown(paced_hz: float | None) -> dict:
             n0 = len(published)
             t0 = time.perf_counter()
             s.handle_pose(decode(data, expect=Pose), t0)
+            s._finish_tear()  # the particle-map update for the tear (the worker runs it once the delta is out)
             t1 = time.perf_counter()
             if len(published) > n0:
                 server.append((t1 - t0) * 1e3)
@@ -477,7 +478,8 @@ def notes(res: dict) -> list[str]:
     out = []
     rtt = res["raw_zenoh"]
     out.append(f"raw RTT is put -> pong callback, payload {rtt['payload_bytes']} B both ways (the echo republishes "
-               f"it); put -> main thread woken: p50 {rtt['wake']['p50_ms']:.3f} ms, p99 {rtt['wake']['p99_ms']:.3f} ms; "
+               f"it); put -> main thread woken: p50 {rtt['wake']['p50_ms']:.3f} ms, "
+               f"p99 {rtt['wake']['p99_ms']:.3f} ms; "
                f"{rtt['lost']} lost, {rtt['stale']} stale pongs")
     for tag in ("slab", BUNNY):
         m = res.get(tag)

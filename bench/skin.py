@@ -138,6 +138,7 @@ def walking_session(path: Path, res: dict) -> dict:
                 before = len(sent)
                 t0 = time.perf_counter()
                 s.handle_pose(p, t0)
+                s._finish_tear()  # the particle-map and skin updates for the tear (the worker runs them next)
                 times.append((time.perf_counter() - t0) * 1e3)
                 delta = decode(sent[before], max_bytes=1 << 30) if len(sent) > before else None
                 if delta is not None and delta.KIND == "delta" and i > 0:
@@ -158,7 +159,8 @@ def walking_session(path: Path, res: dict) -> dict:
     res["walking"] = out
     res["notes"].append("session: a tear step is a pose's arrival to its delta's publication (blade, grid rebuild when "
                         "the walk moved the tissue, tear, digest, delta), as the delta's server_us reports it; the "
-                        "particle-map and skin updates that follow the publication are in handle_pose's figures; "
+                        "particle-map and skin updates that follow the publication (the worker runs them once the "
+                        "delta had 1 ms to travel) are in handle_pose's figures; "
                         "the float32 peer is 16 B per moved vertex plus the same 200 B envelope")
     return out
 

@@ -172,6 +172,20 @@ def test_digest_reference_in_plain_python():
     assert dg.full_digest(pos, slots, faces) == expect
 
 
+@pytest.mark.parametrize("nv,nf", [(0, 0), (1, 0), (0, 1), (7, 12), (300, 500)])
+def test_signed_total_is_the_signed_sum_of_the_terms(nv, nf):
+    """The per-delta update (all rows chained in place) against the terms one by one, with random signs."""
+    rng = np.random.default_rng(nv + nf)
+    vs = rng.integers(0, 1 << 31, nv)
+    pos = rng.normal(size=(nv, 3)).astype(np.float32)
+    fs = rng.integers(0, 1 << 31, nf)
+    fv = rng.integers(0, 1 << 31, (nf, 3)).astype(np.uint32)
+    negative = rng.random(nv + nf) < 0.4
+    terms = [int(t) for t in dg.vertex_terms(vs, pos)] + [int(t) for t in dg.face_terms(fs, fv)]
+    expect = sum(-t if neg else t for t, neg in zip(terms, negative)) % (1 << 64)
+    assert dg.signed_total(vs, pos, fs, fv, negative) == expect
+
+
 def test_server_digest_kernels_match_the_protocol_digest():
     from lacero_server.service.digest import face_total, vertex_total
     rng = np.random.default_rng(9)

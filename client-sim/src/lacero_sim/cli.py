@@ -9,6 +9,7 @@ Commands:
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import signal
@@ -106,6 +107,8 @@ def run_replay(args) -> tuple[int, dict | None]:
             client.join(args.mesh, args.width, gesture.tool.blade_length or DEFAULT_BLADE, wait=args.join_timeout,
                         d=getattr(args, "d", None))
             mirror = Mirror(client.snapshot())
+            gc.collect()
+            gc.freeze()  # what is loaded lives as long as the replay: keep it out of the collector's passes
             replayer, report = replay(client, gesture, mirror, speed=args.speed)
         except (ServerError, TimeoutError) as exc:
             print(f"lacero-sim replay: {exc}", file=sys.stderr)

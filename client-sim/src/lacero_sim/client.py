@@ -1,6 +1,7 @@
 """A thin Lacero client over Zenoh: join, snapshot, poses out, deltas and frames in. What a headset does.
 
-Callbacks only enqueue (a slow callback would stall the Zenoh session); the caller drains the queue.
+The delta callback only enqueues (and then calls ``on_update``, if set, so a caller can apply at once what is
+queued; a slow callback would stall the Zenoh session); the caller drains the queue.
 """
 
 from __future__ import annotations
@@ -32,6 +33,8 @@ class LaceroClient:
         self.bytes_up = 0
         self.bytes_down = 0
         self.deltas: queue.Queue = queue.Queue()
+        #: called (no arguments) on the Zenoh callback thread after each update is queued
+        self.on_update = None
         self.others: queue.Queue = queue.Queue(maxsize=10_000)
         self._pose_pub = self.z.declare_publisher(keys.pose(session_id, client_id),
                                                   congestion_control=zenoh.CongestionControl.BLOCK, express=True)
@@ -44,6 +47,11 @@ class LaceroClient:
     def _on_delta(self, sample: zenoh.Sample) -> None:
         data = sample.payload.to_bytes()
         self.deltas.put((time.perf_counter(), data))
+        if self.on_update is not None:
+            try:
+                self.on_update()
+            except Exception:  # a bug in the handler must not break the subscription
+                log.exception("update handler failed")
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
         if str(sample.key_expr).endswith("/" + self.client_id):

@@ -11,6 +11,8 @@ to stop) so the mirror ends on the server's resting state.
 from __future__ import annotations
 
 import math
+import queue
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -45,32 +47,72 @@ class ReplayStats:
 
 
 class Replayer:
+    """Applies a session's updates to a mirror and keeps the figures.
+
+    Updates are applied as they arrive, on the Zenoh callback thread (latency is measured to the apply), unless
+    the main thread is applying already or a snapshot must be fetched first: a callback must not wait on a
+    query, so a gap or a mismatch is left to :meth:`drain`, which the main thread calls. Everything is applied
+    under one lock, in arrival order."""
+
     def __init__(self, client: LaceroClient, mirror: Mirror):
         self.client = client
         self.mirror = mirror
         self.stats = ReplayStats()
         self.sent: dict[int, float] = {}
         self.last_update = time.perf_counter()
+        self._lock = threading.Lock()
+        self._arrived = threading.Event()
+        self._resync_due = False
+        self._held = None  # the update that showed a gap, applied after the snapshot
+        self._updates = 0  # updates taken off the queue
+        client.on_update = self._on_arrival
+
+    def detach(self) -> None:
+        """Stop applying on arrival: later updates wait in the client's queue (for :meth:`drain`, or others)."""
+        if self.client.on_update == self._on_arrival:
+            self.client.on_update = None
+
+    def _on_arrival(self) -> None:
+        if not self._resync_due and self._lock.acquire(blocking=False):
+            try:
+                self._apply_queued(in_callback=True)
+            finally:
+                self._lock.release()
+        self._arrived.set()
 
     def drain(self, block_until: float | None = None) -> None:
-        """Apply every queued delta (waiting until ``block_until`` for more, if given)."""
-        q = self.client.deltas
+        """Apply every queued update, and any recovery the callback left (waiting until ``block_until`` for
+        more, if given, or until an update completes the answers to every pose sent)."""
+        seen = self._updates
         while True:
-            timeout = None if block_until is None else block_until - time.perf_counter()
-            try:
-                if timeout is None:
-                    arrived, data = q.get_nowait()
-                elif timeout <= 0:
-                    return
-                else:
-                    arrived, data = q.get(timeout=timeout)
-            except Exception:
+            with self._lock:
+                self._arrived.clear()
+                if self._resync_due:
+                    self._resync_due = False
+                    held, self._held = self._held, None
+                    if held is not None:
+                        self._apply(*held)  # counts the gap and fetches the snapshot
+                    else:
+                        self._resync()
+                self._apply_queued()
+            if block_until is None or (self._updates > seen and self.all_answered()):
                 return
-            self._apply(data, arrived)
-            if block_until is not None and self.all_answered():
+            timeout = block_until - time.perf_counter()
+            if timeout <= 0:
                 return
+            self._arrived.wait(timeout)
 
-    def _apply(self, data: bytes, arrived: float) -> None:
+    def _apply_queued(self, in_callback: bool = False) -> None:
+        q = self.client.deltas
+        while not self._resync_due:
+            try:
+                arrived, data = q.get_nowait()
+            except queue.Empty:
+                return
+            self._apply(data, arrived, in_callback)
+
+    def _apply(self, data: bytes, arrived: float, in_callback: bool = False) -> None:
+        self._updates += 1
         self.last_update = arrived
         try:
             delta = self.client.decode_update(data)
@@ -82,6 +124,10 @@ class Replayer:
             self.stats.duplicates += 1
             return
         if delta.prev != m.seq:
+            if in_callback:
+                self.client.bytes_down -= len(data)  # counted again when drain applies it
+                self._held, self._resync_due = (data, arrived), True
+                return
             self.stats.gaps += 1
             self._resync()
             if delta.seq <= self.mirror.seq or delta.prev != self.mirror.seq:
@@ -99,7 +145,10 @@ class Replayer:
             self._answered(delta, now, arrived)
         if not ok:  # the mirror is wrong: count it, and start again from a snapshot
             self.stats.mismatches += 1
-            self._resync()
+            if in_callback:
+                self._resync_due = True
+            else:
+                self._resync()
 
     def _answered(self, delta: Delta, now: float, arrived: float) -> None:
         if delta.client == self.client.client_id and delta.pose_seq in self.sent:
@@ -131,26 +180,29 @@ def replay(client: LaceroClient, gesture: Gesture, mirror: Mirror, speed: float 
     After the last sample, wait until every scalpel pose is answered, then until no update has come for
     ``quiet`` seconds (the soft body is at rest), at most ``settle_timeout`` seconds."""
     r = Replayer(client, mirror)
-    t0 = time.perf_counter()
-    start_t = gesture.samples[0].t if gesture.samples else 0.0
-    for seq, s in enumerate(gesture.samples, start=1):
-        due = t0 + (s.t - start_t) / speed
-        r.drain(block_until=None)
-        while (wait := due - time.perf_counter()) > 0:
-            r.drain(block_until=time.perf_counter() + min(wait, 0.002))
-        radius = s.radius or gesture.tool.radius or 0.0
-        pose = Pose(client.client_id, seq, time.time(), s.tool, s.p, s.q, s.active, radius)
-        if s.active and s.tool == "scalpel":
-            r.sent[seq] = time.perf_counter()
-        client.send_pose(pose)
-    deadline = time.perf_counter() + answer_timeout
-    while not r.all_answered() and time.perf_counter() < deadline:
-        r.drain(block_until=min(deadline, time.perf_counter() + 0.05))
-    deadline = time.perf_counter() + settle_timeout
-    moves = r.stats.frames > 0 or any(s.tool != "scalpel" for s in gesture.samples)
-    while moves and time.perf_counter() - r.last_update < quiet and time.perf_counter() < deadline:
-        r.drain(block_until=min(deadline, time.perf_counter() + 0.05))
-    came_to_rest = (time.perf_counter() - r.last_update >= quiet) if moves else None
+    try:
+        t0 = time.perf_counter()
+        start_t = gesture.samples[0].t if gesture.samples else 0.0
+        for seq, s in enumerate(gesture.samples, start=1):
+            due = t0 + (s.t - start_t) / speed
+            r.drain(block_until=None)
+            while (wait := due - time.perf_counter()) > 0:
+                r.drain(block_until=time.perf_counter() + min(wait, 0.002))
+            radius = s.radius or gesture.tool.radius or 0.0
+            pose = Pose(client.client_id, seq, time.time(), s.tool, s.p, s.q, s.active, radius)
+            if s.active and s.tool == "scalpel":
+                r.sent[seq] = time.perf_counter()
+            client.send_pose(pose)
+        deadline = time.perf_counter() + answer_timeout
+        while not r.all_answered() and time.perf_counter() < deadline:
+            r.drain(block_until=min(deadline, time.perf_counter() + 0.05))
+        deadline = time.perf_counter() + settle_timeout
+        moves = r.stats.frames > 0 or any(s.tool != "scalpel" for s in gesture.samples)
+        while moves and time.perf_counter() - r.last_update < quiet and time.perf_counter() < deadline:
+            r.drain(block_until=min(deadline, time.perf_counter() + 0.05))
+        came_to_rest = (time.perf_counter() - r.last_update >= quiet) if moves else None
+    finally:
+        r.detach()
     r.drain()
     st = r.stats
     recovered = len(r.covered())

@@ -72,23 +72,38 @@ def sub(a: int, b: int) -> int:
     return (a - b) & 0xFFFFFFFFFFFFFFFF
 
 
+_S30, _S27, _S31 = np.uint64(30), np.uint64(27), np.uint64(31)
+
+
 def signed_total(vertex_slots, pos32, face_slots, face_vert, negative) -> int:
     """Sum modulo 2**64 of vertex terms and face terms in one pass, each row subtracted where ``negative``
-    (one bool per vertex row, then per face row) is set. This is the per-delta update in a few array ops."""
+    (one bool per vertex row, then per face row) is set. This is the per-delta update: the four words of every
+    row are chained in place, a few dozen array operations whatever the delta's size (numpy integer arrays
+    wrap modulo 2**64 silently)."""
     nv, nf = len(vertex_slots), len(face_slots)
-    words = np.empty((nv + nf, 4), np.uint64)
-    words[:nv, 0] = np.asarray(vertex_slots, np.uint64) ^ VERTEX_KEY
-    words[:nv, 1:] = np.ascontiguousarray(pos32, dtype="<f4").view("<u4")
-    words[nv:, 0] = np.asarray(face_slots, np.uint64) ^ FACE_KEY
-    words[nv:, 1:] = face_vert
-    with np.errstate(over="ignore"):
-        h = _mix(words[:, 0])
-        h = _mix(h ^ words[:, 1])
-        h = _mix(h ^ words[:, 2])
-        h = _mix(h ^ words[:, 3])
-        plus = int(h[~negative].sum(dtype=np.uint64))
-        minus = int(h[negative].sum(dtype=np.uint64))
-    return (plus - minus) & 0xFFFFFFFFFFFFFFFF
+    words = np.empty((4, nv + nf), np.uint64)
+    words[0, :nv] = vertex_slots
+    words[0, :nv] ^= VERTEX_KEY
+    words[1:, :nv] = np.ascontiguousarray(pos32, dtype="<f4").view("<u4").T
+    words[0, nv:] = face_slots
+    words[0, nv:] ^= FACE_KEY
+    words[1:, nv:] = np.asarray(face_vert).T
+    h = words[0]
+    t = np.empty_like(h)
+    for j in range(4):
+        if j:
+            h ^= words[j]
+        np.right_shift(h, _S30, out=t)
+        h ^= t
+        h *= _M1
+        np.right_shift(h, _S27, out=t)
+        h ^= t
+        h *= _M2
+        np.right_shift(h, _S31, out=t)
+        h ^= t
+    everything = int(h.sum(dtype=np.uint64))
+    minus = int(h[negative].sum(dtype=np.uint64))
+    return (everything - 2 * minus) & 0xFFFFFFFFFFFFFFFF
 
 
 def full_digest(pos32: np.ndarray, face_slots: np.ndarray, face_vert: np.ndarray) -> int:

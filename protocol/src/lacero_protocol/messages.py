@@ -38,56 +38,67 @@ def _none(cols: int):
     return lambda: np.zeros((0, cols), np.float32)
 
 
-def _check(kind: str, name: str, ftype: str, value):
-    """Validate one field; returns its value (arrays as read-only views of the message bytes)."""
-    spec = _ARRAY.get(ftype)
-    if spec is not None:
-        dtype, cols = spec
+def _array_checker(dtype: str, cols: int):
+    item = np.dtype(dtype).itemsize * max(cols, 1)
+    floats = dtype == "<f4"
+    shape = f"{dtype}{' x' + str(cols) if cols else ''}"
+
+    def check(kind, name, value):
         if not isinstance(value, (bytes, bytearray)):
-            raise ProtocolError(f"{kind}.{name} must be binary ({dtype}{' x' + str(cols) if cols else ''})")
-        item = np.dtype(dtype).itemsize * max(cols, 1)
+            raise ProtocolError(f"{kind}.{name} must be binary ({shape})")
         if len(value) % item:
             raise ProtocolError(f"{kind}.{name} has {len(value)} bytes, not a whole number of {item}-byte rows")
         arr = np.frombuffer(value, dtype=dtype)
         if cols:
             arr = arr.reshape(-1, cols)
-        if dtype == "<f4" and len(arr) and not np.isfinite(arr).all():
+        if floats and len(arr) and not np.isfinite(arr).all():
             raise ProtocolError(f"{kind}.{name} holds NaN or infinity")
         return arr
-    if ftype == "bin":
-        if not isinstance(value, (bytes, bytearray)):
-            raise ProtocolError(f"{kind}.{name} must be binary")
-        return bytes(value)
-    if ftype == "str":
-        if type(value) is not str:
-            raise ProtocolError(f"{kind}.{name} must be a string")
+    return check
+
+
+def _check_bin(kind, name, value):
+    if not isinstance(value, (bytes, bytearray)):
+        raise ProtocolError(f"{kind}.{name} must be binary")
+    return bytes(value)
+
+
+def _exact(pytype, what: str):
+    def check(kind, name, value):
+        if type(value) is not pytype:
+            raise ProtocolError(f"{kind}.{name} must be {what}")
         return value
-    if ftype == "int" or ftype == "uint64":
-        if type(value) is not int or value < 0 or value >= 1 << 64:
-            raise ProtocolError(f"{kind}.{name} must be a non-negative integer")
-        return value
-    if ftype == "float":
-        if type(value) is float:
-            if value - value != 0.0:  # NaN or infinity
-                raise ProtocolError(f"{kind}.{name} must be a finite number")
-            return value
-        if type(value) is not int:
+    return check
+
+
+_check_str = _exact(str, "a string")
+_check_bool = _exact(bool, "true or false")
+
+
+def _check_int(kind, name, value):
+    if type(value) is not int or value < 0 or value >= 1 << 64:
+        raise ProtocolError(f"{kind}.{name} must be a non-negative integer")
+    return value
+
+
+def _check_float(kind, name, value):
+    if type(value) is float:
+        if value - value != 0.0:  # NaN or infinity
             raise ProtocolError(f"{kind}.{name} must be a finite number")
-        return float(value)
-    if ftype == "bool":
-        if type(value) is not bool:
-            raise ProtocolError(f"{kind}.{name} must be true or false")
         return value
-    if ftype == "str?":
-        if value is not None and type(value) is not str:
-            raise ProtocolError(f"{kind}.{name} must be a string or nil")
-        return value
-    if ftype == "int?" or ftype == "float?" or ftype == "bool?":
-        return None if value is None else _check(kind, name, ftype[:-1], value)
-    if ftype.endswith("?") and ftype.startswith("vec"):
-        return None if value is None else _check(kind, name, ftype[:-1], value)
-    if ftype.startswith("vec"):
-        n = int(ftype[3:])
+    if type(value) is not int:
+        raise ProtocolError(f"{kind}.{name} must be a finite number")
+    return float(value)
+
+
+def _check_str_or_nil(kind, name, value):
+    if value is not None and type(value) is not str:
+        raise ProtocolError(f"{kind}.{name} must be a string or nil")
+    return value
+
+
+def _vec_checker(n: int):
+    def check(kind, name, value):
         if not isinstance(value, (list, tuple)) or len(value) != n:
             raise ProtocolError(f"{kind}.{name} must be an array of {n} numbers")
         out = []
@@ -96,19 +107,39 @@ def _check(kind: str, name: str, ftype: str, value):
                 raise ProtocolError(f"{kind}.{name} must hold {n} finite numbers")
             out.append(float(x))
         return tuple(out)
+    return check
+
+
+def _or_nil(check):
+    return lambda kind, name, value: None if value is None else check(kind, name, value)
+
+
+def _checker(ftype: str):
+    """The validating reader of one field type: ``check(kind, name, value)`` returns the field's value (arrays
+    as read-only views of the message bytes) or raises ProtocolError naming the field."""
+    if ftype in _ARRAY:
+        return _array_checker(*_ARRAY[ftype])
+    plain = {"bin": _check_bin, "str": _check_str, "int": _check_int, "uint64": _check_int, "float": _check_float,
+             "bool": _check_bool, "str?": _check_str_or_nil}
+    if ftype in plain:
+        return plain[ftype]
+    if ftype.endswith("?"):
+        return _or_nil(_checker(ftype[:-1]))
+    if ftype.startswith("vec"):
+        return _vec_checker(int(ftype[3:]))
     raise AssertionError(ftype)
 
 
-def _to_wire(ftype: str, value):
+def _encoder(ftype: str):
+    """How one field type goes on the wire: arrays as little-endian bytes, numbers as msgpack float 64."""
     if ftype in _ARRAY:
-        dtype, cols = _ARRAY[ftype]
-        arr = np.ascontiguousarray(value, dtype=dtype)
-        return arr.tobytes()
-    if ftype.startswith("vec") and value is not None:  # numbers as msgpack float 64
-        return [float(x) for x in value]
-    if ftype in ("float", "float?") and value is not None:
-        return float(value)
-    return value
+        dtype = _ARRAY[ftype][0]
+        return lambda value: np.ascontiguousarray(value, dtype=dtype).tobytes()
+    if ftype.startswith("vec"):
+        return lambda value: None if value is None else [float(x) for x in value]
+    if ftype in ("float", "float?"):
+        return lambda value: None if value is None else float(value)
+    return None  # as it is
 
 
 @dataclass(frozen=True)
@@ -118,9 +149,22 @@ class Message:
 
     def encode(self) -> bytes:
         body = {"v": VERSION, "kind": self.KIND}
-        for name, ftype in self.FIELDS:
-            body[name] = _to_wire(ftype, getattr(self, name))
+        for name, enc in _codecs(type(self))[1]:
+            value = getattr(self, name)
+            body[name] = value if enc is None else enc(value)
         return msgpack.packb(body, use_bin_type=True)
+
+
+_CODECS: dict[type, tuple] = {}
+
+
+def _codecs(cls) -> tuple:
+    """Per message class, built once: ((name, checker) per field, (name, encoder) per field)."""
+    c = _CODECS.get(cls)
+    if c is None:
+        c = _CODECS[cls] = (tuple((n, _checker(t)) for n, t in cls.FIELDS),
+                            tuple((n, _encoder(t)) for n, t in cls.FIELDS))
+    return c
 
 
 _KINDS: dict[str, type[Message]] = {}
@@ -429,12 +473,12 @@ def decode(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES, expect: type[Message
         raise ProtocolError(f"expected a {expect.KIND!r} message, got {kind!r}", "unexpected_kind")
     values = {}
     defaults = _optional_fields(cls)
-    for name, ftype in cls.FIELDS:
+    for name, check in _codecs(cls)[0]:
         if name not in body:
             if name in defaults:
                 continue
             raise ProtocolError(f"{kind}.{name} is missing")
-        values[name] = _check(kind, name, ftype, body[name])
+        values[name] = check(kind, name, body[name])
     msg = cls(**values)
     _validate(msg)
     return msg

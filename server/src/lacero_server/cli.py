@@ -17,6 +17,7 @@ written.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import sys
@@ -238,6 +239,10 @@ def cmd_serve(args) -> int:
                                                max_vertices=args.max_vertices, idle_timeout=args.idle_timeout,
                                                max_message_bytes=args.max_message_bytes,
                                                physics_rate=args.physics_rate))
+        # everything loaded so far lives as long as the server: keep it out of the collector's full passes,
+        # which would otherwise walk numba's and zenoh's objects in the middle of a tear
+        gc.collect()
+        gc.freeze()
         listen = args.listen if args.listen is not None else args._listen_default
         log.info("ready: serving lacero/v1 sessions (mode %s, listening on %s; kernels loaded in %.0f ms, "
                  "up in %.2f s)", args.mode, ", ".join(listen) or "nothing", cold, time.perf_counter() - t0)

@@ -115,8 +115,13 @@ class TissueMesh:
         k = n - len(take)
         if k <= 0:
             return take
-        extra = []
         free = self._free_faces
+        if not free:
+            out = np.empty(n, np.int32)
+            out[: len(take)] = take
+            out[len(take):] = np.arange(self.face_high, self.face_high + k)
+            return out
+        extra = []
         while len(extra) < k and free:
             f = free.pop()
             if not self.face_alive[f] and f not in extra:

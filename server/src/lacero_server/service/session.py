@@ -77,6 +77,8 @@ class SessionLimits:
 #: default grabber reach and probe radius, as fractions of the tissue's largest extent
 GRAB_REACH_FRACTION = 0.05
 PROBE_RADIUS_FRACTION = 0.05
+#: how long the worker lets a published delta travel before it updates the particle map for the tear (s)
+AFTER_TEAR_DELAY = 0.001
 #: the soft body sleeps after this many steps slower than SLEEP_SPEED_FRACTION extents per second
 SLEEP_STEPS = 10
 SLEEP_SPEED_FRACTION = 1e-3
@@ -105,7 +107,7 @@ class Session:
         self.seq = 0
         self._next_tick = time.perf_counter()
         self._build()
-        self._queue: queue.Queue = queue.Queue()
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._run, name=f"session-{session_id}", daemon=True)
         self._thread.start()
 
@@ -117,6 +119,7 @@ class Session:
         lo = self.mesh.vertex_pos[: self.mesh.vertex_count].min(axis=0)
         hi = self.mesh.vertex_pos[: self.mesh.vertex_count].max(axis=0)
         self._centre, self._half, self._size = (lo + hi) / 2, (hi - lo) / 2, float((hi - lo).max())
+        self._box = (self._centre.tolist(), self._half.tolist())
         self.soft = SoftBody(self.mesh, self.physics)
         self.physics = self.soft.params  # with d resolved for this tissue
         self.skinned = None
@@ -129,6 +132,7 @@ class Session:
         self.torn = False
         self.awake = False
         self._pose_pending = False
+        self._after_tear = None  # the last tear's StepResult, until the particle map has taken it in
         self._slow_steps = 0
         self.digest = self._full_digest()
         self._leaving = 0
@@ -181,13 +185,19 @@ class Session:
     def _run(self) -> None:
         while True:
             timeout = max(0.0, self._next_tick - time.perf_counter()) if self.awake else None
+            if self._after_tear is not None:
+                timeout = AFTER_TEAR_DELAY if timeout is None else min(timeout, AFTER_TEAR_DELAY)
             try:
                 fn = self._queue.get(timeout=timeout)
             except queue.Empty:
-                fn = self._tick
+                fn = self._tick if self.awake and time.perf_counter() >= self._next_tick else None
+                if fn is None:
+                    self._finish_tear()
+                    continue
             if fn is None:
                 return
             try:
+                self._finish_tear()  # every operation sees the particle map of the torn tissue
                 fn()
                 if self.awake and fn is not self._tick and time.perf_counter() >= self._next_tick:
                     self._tick()  # a busy queue must not starve the physics
@@ -208,6 +218,7 @@ class Session:
 
     def _tick(self) -> None:
         """One physics step, its frame, and sleep once everything has come to rest."""
+        self._finish_tear()
         dt = 1.0 / self.physics.rate
         now = time.perf_counter()
         self._next_tick += dt
@@ -272,13 +283,15 @@ class Session:
 
         ``received`` (time.perf_counter() when the pose arrived) lets the delta say how long the server
         took, for latency dashboards."""
+        self._finish_tear()
         self._received = received
         if self._identity:
             p_mesh = np.array(pose.p)
         else:
             p_mesh = self._inverse[:3, :3] @ np.asarray(pose.p) + self._inverse[:3, 3]
-        outside = np.maximum(np.abs(p_mesh - self._centre) - self._half, 0.0)  # distance to the bounding box
-        if np.linalg.norm(outside) > self.limits.max_pose_distance * self._size:
+        # distance to the bounding box, in floats (numpy's call overhead would cost more on a 3-vector)
+        outside = [max(abs(float(x) - c) - h, 0.0) for x, c, h in zip(p_mesh, self._box[0], self._box[1])]
+        if math.hypot(*outside) > self.limits.max_pose_distance * self._size:
             return Error("bad_pose", f"pose {pose.seq} of {pose.client} is more than "
                          f"{self.limits.max_pose_distance:g} tissue sizes from the tissue", f"pose/{pose.seq}")
         if pose.tool not in Pose.TOOLS:
@@ -311,12 +324,18 @@ class Session:
             err = None
         self._publish_delta(record, pose)
         if record is not None and not record.is_empty:
-            # after the delta is out (it does not depend on the particles), before the next physics step
             self.torn = True
+            self._after_tear = result
+        return err
+
+    def _finish_tear(self) -> None:
+        """Update the particle map (and skin) for the last tear. It waits until the delta is on its way and the
+        clients had a moment to apply it (the delta does not depend on it), or until the next piece of work."""
+        result, self._after_tear = self._after_tear, None
+        if result is not None:
             self.soft.after_tear(result, self.engine.tol.plane)
             if self.skinned is not None:
-                self.skinned.after_tear(record, result.root_corners)
-        return err
+                self.skinned.after_tear(result.record, result.root_corners)
 
     def _tool_pose(self, pose: Pose, p_mesh: np.ndarray) -> None:
         """A grabber holds the surface point nearest its first active pose and drags it; a probe is a sphere

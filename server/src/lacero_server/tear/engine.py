@@ -196,8 +196,9 @@ class TearEngine:
         removed = self._out_removed[:nrem].astype(np.int32)
         vids = m.reserve_vertices(nnew)
         fids = m.reserve_faces(nout, removed)
+        base = m.vertex_count - 1  # the kernel numbers its k-th new vertex -k-1; it goes to slot vids[k]
         fv = self._out_fvert[:nout]
-        fv = np.where(fv >= 0, fv, vids[np.maximum(-fv - 1, 0)] if nnew else fv).astype(np.int32)
+        fv = np.where(fv >= 0, fv, base - fv).astype(np.int32)
         record = ChangeRecord(
             version=m.version + 1,
             vertex_ids=vids,
@@ -217,7 +218,7 @@ class TearEngine:
         lip_slots, lip_dirs = _NO_LIPS
         if nlip:
             lv = self._out_lip_v[:nlip]
-            lip_slots = np.where(lv >= 0, lv, vids[np.maximum(-lv - 1, 0)] if nnew else lv).astype(np.int32)
+            lip_slots = np.where(lv >= 0, lv, base - lv).astype(np.int32)
             lip_dirs = self._out_lip_dir[:nlip].copy()
             if self.record_lips:
                 self._lips.append((lip_slots, lip_dirs, stroke, (0.5 * (prev.tip + prev.end),
@@ -225,7 +226,7 @@ class TearEngine:
         n = pieces.normal
         quad = np.array([prev.tip, prev.end, sample.end, sample.tip])
         off = quad @ n
-        plane = np.append(n, off[0])
+        plane = np.array((n[0], n[1], n[2], off[0]))
         quad[2:] -= (off[2:, None] - off[0]) * n  # the second blade projected onto the plane
         return StepResult(record, defects, root_corners, removed_corners, plane, lip_slots, lip_dirs, quad,
                           stroke)
