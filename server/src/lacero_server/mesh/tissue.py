@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from lacero_protocol.change import ChangeRecord, apply_topology
+from lacero_protocol.change import ChangeRecord
 
 #: corner attributes interpolated and then renormalised to unit length
 UNIT_ATTRIBUTES = frozenset({"normal"})
@@ -55,7 +55,9 @@ class TissueMesh:
         self.face_alive = np.zeros(fcap, np.bool_)
         self.face_alive[:nf] = True
         self.face_high = nf  # slots [face_high, capacity) have never been used
-        self._free_faces: list[int] = []
+        # a stack of face slots freed by earlier changes (an entry whose slot is alive again is skipped lazily)
+        self._free = np.empty(max(16, fcap // 8), np.int32)
+        self._nfree = 0
         self.corner_attr: dict[str, np.ndarray] = {}
         for name, values in (corner_attr or {}).items():
             values = np.asarray(values)
@@ -111,24 +113,10 @@ class TissueMesh:
     def reserve_faces(self, n: int, freed: np.ndarray) -> np.ndarray:
         """Slots for ``n`` new faces: first the slots ``freed`` by the same change, then old free slots, then
         fresh ones at the end."""
-        take = freed[:n].astype(np.int32)
-        k = n - len(take)
-        if k <= 0:
-            return take
-        free = self._free_faces
-        if not free:
-            out = np.empty(n, np.int32)
-            out[: len(take)] = take
-            out[len(take):] = np.arange(self.face_high, self.face_high + k)
-            return out
-        extra = []
-        while len(extra) < k and free:
-            f = free.pop()
-            if not self.face_alive[f] and f not in extra:
-                extra.append(f)
-        k -= len(extra)
-        return np.concatenate([take, np.asarray(extra, np.int32),
-                               np.arange(self.face_high, self.face_high + k, dtype=np.int32)])
+        out = np.empty(n, np.int32)
+        self._nfree = reserve_kernel(np.ascontiguousarray(freed, np.int32), self._free, self._nfree,
+                                     self.face_alive, self.face_high, out)
+        return out
 
     # -- change --------------------------------------------------------------------------------------------
 
@@ -144,15 +132,22 @@ class TissueMesh:
         new_attr = {}
         if len(record.face_ids) and self.corner_attr:
             new_attr = interpolate_corner_attributes(self.corner_attr, record.face_root, record.face_bary)
-        apply_topology(record, self.vertex_pos, self.face_vert, self.face_alive)
+        if self._nfree + len(record.face_removed) > len(self._free):
+            grown = np.empty(2 * (self._nfree + len(record.face_removed)), np.int32)
+            grown[: self._nfree] = self._free[: self._nfree]
+            self._free = grown
+        # the topology as apply_topology has it (one compiled pass); removed slots that were not written
+        # again go on the free stack
+        self._nfree = apply_kernel(np.ascontiguousarray(record.vertex_ids, np.int32),
+                                   np.ascontiguousarray(record.vertex_pos, np.float64),
+                                   np.ascontiguousarray(record.face_removed, np.int32),
+                                   np.ascontiguousarray(record.face_ids, np.int32),
+                                   np.ascontiguousarray(record.face_vert, np.int32), self.vertex_pos,
+                                   self.face_vert, self.face_alive, self._free, self._nfree)
         for name, values in new_attr.items():
             self.corner_attr[name][record.face_ids] = values
         self.vertex_count = max(self.vertex_count, nv)
         self.face_high = max(self.face_high, nf)
-        # removed slots that were not written again become free; a free slot written later is skipped lazily
-        freed = record.face_removed[~self.face_alive[record.face_removed]]
-        if len(freed):
-            self._free_faces.extend(freed.tolist())
         self.version = record.version
 
     # -- views ---------------------------------------------------------------------------------------------
@@ -183,6 +178,59 @@ class TissueMesh:
     def extent(self) -> float:
         p = self.vertex_pos[: self.vertex_count]
         return float((p.max(axis=0) - p.min(axis=0)).max())
+
+
+@njit(cache=True, nogil=True)
+def reserve_kernel(freed, free, nfree, face_alive, face_high, out):
+    """Fill ``out`` with face slots: ``freed`` first, then slots popped from the stack ``free[:nfree]`` (an
+    entry whose slot is alive, or already taken here, is dropped), then fresh slots from ``face_high`` on.
+    Returns the stack's new size."""
+    n = out.shape[0]
+    i = 0
+    while i < n and i < freed.shape[0]:
+        out[i] = freed[i]
+        i += 1
+    while i < n and nfree > 0:
+        nfree -= 1
+        f = free[nfree]
+        if face_alive[f]:
+            continue
+        taken = False
+        for j in range(i):
+            if out[j] == f:
+                taken = True
+                break
+        if not taken:
+            out[i] = f
+            i += 1
+    fresh = face_high
+    while i < n:
+        out[i] = fresh
+        fresh += 1
+        i += 1
+    return nfree
+
+
+@njit(cache=True, nogil=True)
+def apply_kernel(vertex_ids, new_pos, face_removed, face_ids, new_vert, vertex_pos, face_vert, face_alive, free,
+                 nfree):
+    """:func:`lacero_protocol.change.apply_topology` in one compiled pass (arrays large enough), then every
+    removed slot that was not written again pushed on the free stack ``free[:nfree]``. Returns its new size."""
+    for f in face_removed:
+        face_alive[f] = False
+    for i in range(vertex_ids.shape[0]):
+        for k in range(3):
+            vertex_pos[vertex_ids[i], k] = new_pos[i, k]
+    for i in range(face_ids.shape[0]):
+        f = face_ids[i]
+        for k in range(3):
+            face_vert[f, k] = new_vert[i, k]
+        face_alive[f] = True
+    for f in face_removed:
+        if not face_alive[f]:
+            free[nfree] = f
+            nfree += 1
+    return nfree
 
 
 def interpolate_corner_attributes(corner_attr: dict, face_root: np.ndarray, face_bary: np.ndarray) -> dict:

@@ -13,6 +13,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from lacero_protocol.change import ChangeRecord
 
@@ -197,8 +198,8 @@ class TearEngine:
         vids = m.reserve_vertices(nnew)
         fids = m.reserve_faces(nout, removed)
         base = m.vertex_count - 1  # the kernel numbers its k-th new vertex -k-1; it goes to slot vids[k]
-        fv = self._out_fvert[:nout]
-        fv = np.where(fv >= 0, fv, base - fv).astype(np.int32)
+        fv = np.empty((nout, 3), np.int32)
+        slot_kernel(self._out_fvert[:nout].reshape(-1), base, fv.reshape(-1))
         record = ChangeRecord(
             version=m.version + 1,
             vertex_ids=vids,
@@ -218,7 +219,8 @@ class TearEngine:
         lip_slots, lip_dirs = _NO_LIPS
         if nlip:
             lv = self._out_lip_v[:nlip]
-            lip_slots = np.where(lv >= 0, lv, base - lv).astype(np.int32)
+            lip_slots = np.empty(nlip, np.int32)
+            slot_kernel(lv, base, lip_slots)
             lip_dirs = self._out_lip_dir[:nlip].copy()
             if self.record_lips:
                 self._lips.append((lip_slots, lip_dirs, stroke, (0.5 * (prev.tip + prev.end),
@@ -279,6 +281,15 @@ class TearEngine:
             f = np.sin(np.pi * (u[idx] - u[idx].min()) / span)
             offsets[idx] = distance * f[:, None] * dirs[idx]
         self.mesh.vertex_pos[slots] += offsets
+
+
+@njit(cache=True, nogil=True)
+def slot_kernel(local, base, out):
+    """Vertex slots of a step's output: ``local`` >= 0 is a slot already, -k-1 is the k-th new vertex, which
+    goes to slot ``base + 1 + k``."""
+    for i in range(local.shape[0]):
+        v = local[i]
+        out[i] = v if v >= 0 else base - v
 
 
 def timed_steps(engine: TearEngine, samples) -> list[float]:

@@ -1,0 +1,87 @@
+"""The tissue state's compiled slot reservation and record application against slow, obvious twins."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lacero_protocol.change import ChangeRecord, apply_topology
+from lacero_server.mesh.tissue import TissueMesh
+
+
+def reserve_reference(n, freed, free_list, face_alive, face_high):
+    """Slots for n faces: ``freed`` first, then the free list popped from its end (dropping slots alive again
+    or taken already), then fresh slots from face_high. Returns (slots, the free list left)."""
+    out = [int(f) for f in freed[:n]]
+    free = list(free_list)
+    while len(out) < n and free:
+        f = free.pop()
+        if not face_alive[f] and f not in out:
+            out.append(f)
+    fresh = face_high
+    while len(out) < n:
+        out.append(fresh)
+        fresh += 1
+    return out, free
+
+
+def random_change(rng, mesh: TissueMesh) -> ChangeRecord:
+    """Remove some live faces, add vertices, write faces into reserved slots (as a tear step would)."""
+    alive = mesh.alive_faces()
+    removed = rng.choice(alive, size=min(len(alive), int(rng.integers(0, 6))), replace=False).astype(np.int32)
+    nnew = int(rng.integers(0, 4))
+    vids = mesh.reserve_vertices(nnew)
+    nout = int(rng.integers(0, 9))
+    fids = mesh.reserve_faces(nout, removed)
+    nv = mesh.vertex_count + nnew
+    return ChangeRecord(mesh.version + 1, vids, rng.normal(size=(nnew, 3)), removed, fids,
+                        rng.integers(0, nv, size=(nout, 3)).astype(np.int32), np.zeros(nout, np.int32),
+                        np.zeros((nout, 3, 3)))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_compiled_apply_and_reservation_match_their_twins(seed):
+    rng = np.random.default_rng(seed)
+    pos = rng.normal(size=(12, 3))
+    faces = rng.integers(0, 12, size=(10, 3))
+    mesh = TissueMesh(pos, faces, spare=0.2)  # small capacity, so the arrays and the free stack grow
+    twin_pos, twin_fv, twin_alive = mesh.vertex_pos.copy(), mesh.face_vert.copy(), mesh.face_alive.copy()
+    twin_free: list[int] = []
+    deepest = 0
+    for _ in range(200):
+        alive_before = mesh.face_alive.copy()
+        high_before = mesh.face_high
+        record = random_change(rng, mesh)
+        expect, twin_free = reserve_reference(len(record.face_ids), record.face_removed, twin_free, alive_before,
+                                              high_before)
+        assert record.face_ids.tolist() == expect
+        assert len(set(expect)) == len(expect)
+        taken = [f for f in expect if f < len(alive_before) and f not in set(record.face_removed.tolist())]
+        assert not alive_before[taken].any()  # no live face is written over, except the ones it removes
+        mesh.apply(record)
+        # the twin: protocol's apply_topology on plain arrays, and the removed slots not written again freed
+        need_v, need_f = record.vertex_capacity_needed(), record.face_capacity_needed()
+        if need_v > len(twin_pos):
+            twin_pos = np.concatenate([twin_pos, np.zeros((need_v - len(twin_pos), 3))])
+        if need_f > len(twin_fv):
+            twin_fv = np.concatenate([twin_fv, np.zeros((need_f - len(twin_fv), 3), np.int32)])
+            twin_alive = np.concatenate([twin_alive, np.zeros(need_f - len(twin_alive), bool)])
+        apply_topology(record, twin_pos, twin_fv, twin_alive)
+        twin_free += [int(f) for f in record.face_removed if not twin_alive[f]]
+        k = len(twin_alive)
+        assert np.array_equal(mesh.face_alive[:k], twin_alive) and not mesh.face_alive[k:].any()
+        live = np.flatnonzero(twin_alive)
+        assert np.array_equal(mesh.face_vert[live], twin_fv[live])
+        assert np.array_equal(mesh.vertex_pos[: mesh.vertex_count], twin_pos[: mesh.vertex_count])
+        assert mesh._free[: mesh._nfree].tolist() == twin_free  # the stack, entry for entry
+        deepest = max(deepest, mesh._nfree)
+    assert mesh.face_capacity > 12 and deepest > 3  # it grew, and slots were freed and taken again
+
+
+def test_a_freed_slot_is_taken_again_before_a_fresh_one():
+    mesh = TissueMesh(np.eye(3), [[0, 1, 2], [0, 2, 1], [1, 0, 2]])
+    gone = ChangeRecord(1, np.zeros(0, np.int32), np.zeros((0, 3)), np.array([1], np.int32),
+                        np.zeros(0, np.int32), np.zeros((0, 3), np.int32), np.zeros(0, np.int32), np.zeros((0, 3, 3)))
+    mesh.apply(gone)
+    assert mesh._free[: mesh._nfree].tolist() == [1]
+    assert mesh.reserve_faces(2, np.zeros(0, np.int32)).tolist() == [1, 3]
