@@ -193,6 +193,30 @@ def test_server_digest_kernels_match_the_protocol_digest():
     faces = rng.integers(0, 300, size=(500, 3)).astype(np.uint32)
     slots = np.arange(500, dtype=np.uint32) * 3
     assert dg.add(vertex_total(np.arange(300), pos), face_total(slots, faces)) == dg.full_digest(pos, slots, faces)
+    # a change record's update in one pass: its vertices and faces in, the removed faces out
+    from lacero_server.service.digest import change_total
+    gone = np.arange(0, 500, 7, dtype=np.int32)
+    gone_fv = rng.integers(0, 300, size=(len(gone), 3)).astype(np.int32)
+    vs = np.arange(40, 90, dtype=np.int32)
+    negative = np.r_[np.zeros(len(vs) + len(slots), bool), np.ones(len(gone), bool)]
+    expect = dg.signed_total(vs, pos[vs], np.r_[slots, gone], np.r_[faces, gone_fv.astype(np.uint32)], negative)
+    assert change_total(vs, pos[vs], slots.astype(np.int32), faces.astype(np.int32), gone, gone_fv) == expect
+
+
+def test_encode_fields_gives_the_bytes_of_the_message():
+    from dataclasses import fields as dc_fields
+    for name in NAMES:
+        msg = M.decode((VECTORS / f"{name}.msgpack").read_bytes())
+        values = {f.name: getattr(msg, f.name) for f in dc_fields(msg)}
+        assert type(msg).encode_fields(**values) == msg.encode(), name
+    d = M.Delta.encode_fields(session="s", seq=2, prev=1, version=1, vertex_ids=np.zeros(0, np.int32),
+                              vertex_pos=np.zeros((0, 3)), face_removed=[], face_ids=[], face_vert=np.zeros((0, 3)),
+                              moved_ids=[], moved_pos=np.zeros((0, 3)), digest=5, client="c", pose_seq=3, pose_t=1)
+    assert M.decode(d).server_us == 0 and len(M.decode(d).face_uv) == 0  # defaults filled in
+    with pytest.raises(TypeError, match="vertex_ids"):
+        M.Delta.encode_fields(session="s", seq=2, prev=1, version=1)
+    with pytest.raises(TypeError, match="colour"):
+        M.Ack.encode_fields(session="s", op="x", seq=1, version=1, colour="red")
 
 
 def test_round_trips_of_every_vector():

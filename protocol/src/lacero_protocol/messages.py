@@ -154,8 +154,42 @@ class Message:
             body[name] = value if enc is None else enc(value)
         return msgpack.packb(body, use_bin_type=True)
 
+    @classmethod
+    def encode_fields(cls, **values) -> bytes:
+        """The bytes of ``cls(**values).encode()`` without making the message, for a sender on a hot path.
+        Fields left out take their defaults; a missing required field is a TypeError, as for the class."""
+        defaults = _defaults(cls)
+        if not values.keys() <= defaults.keys():
+            raise TypeError(f"{cls.__name__} has no field {', '.join(sorted(values.keys() - defaults.keys()))}")
+        body = {"v": VERSION, "kind": cls.KIND}
+        for name, enc in _codecs(cls)[1]:
+            value = values[name] if name in values else defaults[name]()
+            body[name] = value if enc is None else enc(value)
+        return msgpack.packb(body, use_bin_type=True)
+
 
 _CODECS: dict[type, tuple] = {}
+_DEFAULTS: dict[type, dict] = {}
+
+
+def _defaults(cls) -> dict:
+    """Per message class: field name -> a function giving its default (raising TypeError for a required one)."""
+    d = _DEFAULTS.get(cls)
+    if d is None:
+        def required(name):
+            def missing():
+                raise TypeError(f"{cls.__name__}: the field {name!r} is required")
+            return missing
+        d = {}
+        for f in fields(cls):
+            if f.default_factory is not MISSING:
+                d[f.name] = f.default_factory
+            elif f.default is not MISSING:
+                d[f.name] = (lambda v: lambda: v)(f.default)
+            else:
+                d[f.name] = required(f.name)
+        _DEFAULTS[cls] = d
+    return d
 
 
 def _codecs(cls) -> tuple:

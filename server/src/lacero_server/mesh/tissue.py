@@ -122,12 +122,6 @@ class TissueMesh:
 
     def apply(self, record: ChangeRecord) -> None:
         """Apply a change record: the only way the mesh changes."""
-        nv = record.vertex_capacity_needed()
-        nf = record.face_capacity_needed()
-        if nv > self.vertex_capacity:
-            self._grow_vertices(nv)
-        if nf > self.face_capacity:
-            self._grow_faces(nf)
         # Attributes of written faces come from their roots as they were before the change.
         new_attr = {}
         if len(record.face_ids) and self.corner_attr:
@@ -137,13 +131,20 @@ class TissueMesh:
             grown[: self._nfree] = self._free[: self._nfree]
             self._free = grown
         # the topology as apply_topology has it (one compiled pass); removed slots that were not written
-        # again go on the free stack
-        self._nfree = apply_kernel(np.ascontiguousarray(record.vertex_ids, np.int32),
-                                   np.ascontiguousarray(record.vertex_pos, np.float64),
-                                   np.ascontiguousarray(record.face_removed, np.int32),
-                                   np.ascontiguousarray(record.face_ids, np.int32),
-                                   np.ascontiguousarray(record.face_vert, np.int32), self.vertex_pos,
-                                   self.face_vert, self.face_alive, self._free, self._nfree)
+        # again go on the free stack. The kernel writes nothing while the arrays are too small for the record.
+        c = np.ascontiguousarray
+        rec = (c(record.vertex_ids, np.int32), c(record.vertex_pos, np.float64), c(record.face_removed, np.int32),
+               c(record.face_ids, np.int32), c(record.face_vert, np.int32))
+        while True:
+            nfree, nv, nf = apply_kernel(*rec, self.vertex_pos, self.face_vert, self.face_alive, self._free,
+                                         self._nfree)
+            if nfree >= 0:
+                break
+            if nv > self.vertex_capacity:
+                self._grow_vertices(nv)
+            if nf > self.face_capacity:
+                self._grow_faces(nf)
+        self._nfree = nfree
         for name, values in new_attr.items():
             self.corner_attr[name][record.face_ids] = values
         self.vertex_count = max(self.vertex_count, nv)
@@ -214,8 +215,17 @@ def reserve_kernel(freed, free, nfree, face_alive, face_high, out):
 @njit(cache=True, nogil=True)
 def apply_kernel(vertex_ids, new_pos, face_removed, face_ids, new_vert, vertex_pos, face_vert, face_alive, free,
                  nfree):
-    """:func:`lacero_protocol.change.apply_topology` in one compiled pass (arrays large enough), then every
-    removed slot that was not written again pushed on the free stack ``free[:nfree]``. Returns its new size."""
+    """:func:`lacero_protocol.change.apply_topology` in one compiled pass, then every removed slot that was not
+    written again pushed on the free stack ``free[:nfree]``. Returns (the stack's new size, vertex and face
+    capacity the record needs); the size is -1, and nothing is written, when the arrays are too small."""
+    nv = 0
+    for v in vertex_ids:
+        nv = max(nv, v + 1)
+    nf = 0
+    for f in face_ids:
+        nf = max(nf, f + 1)
+    if nv > vertex_pos.shape[0] or nf > face_vert.shape[0]:
+        return -1, nv, nf
     for f in face_removed:
         face_alive[f] = False
     for i in range(vertex_ids.shape[0]):
@@ -230,7 +240,7 @@ def apply_kernel(vertex_ids, new_pos, face_removed, face_ids, new_vert, vertex_p
         if not face_alive[f]:
             free[nfree] = f
             nfree += 1
-    return nfree
+    return nfree, nv, nf
 
 
 def interpolate_corner_attributes(corner_attr: dict, face_root: np.ndarray, face_bary: np.ndarray) -> dict:

@@ -53,3 +53,27 @@ def vertex_total(slots: np.ndarray, pos32: np.ndarray) -> int:
 
 def face_total(slots: np.ndarray, face_vert: np.ndarray) -> int:
     return int(term_sum(_FK, np.ascontiguousarray(slots, np.int64), np.ascontiguousarray(face_vert, np.int64)))
+
+
+@njit(cache=True, nogil=True)
+def change_kernel(vslots, bits, fslots, fv, gone_slots, gone_fv):
+    """Terms entering (vertices with float32 bit patterns ``bits``, faces) minus faces leaving, mod 2**64."""
+    acc = np.uint64(0)
+    for i in range(vslots.shape[0]):
+        acc += _term(_VK, np.uint64(vslots[i]), np.uint64(bits[i, 0]), np.uint64(bits[i, 1]), np.uint64(bits[i, 2]))
+    for i in range(fslots.shape[0]):
+        acc += _term(_FK, np.uint64(fslots[i]), np.uint64(fv[i, 0]), np.uint64(fv[i, 1]), np.uint64(fv[i, 2]))
+    for i in range(gone_slots.shape[0]):
+        acc -= _term(_FK, np.uint64(gone_slots[i]), np.uint64(gone_fv[i, 0]), np.uint64(gone_fv[i, 1]),
+                     np.uint64(gone_fv[i, 2]))
+    return acc
+
+
+def change_total(vertex_slots, pos32, face_slots, face_vert, removed_slots, removed_vert) -> int:
+    """What a change record adds to the digest: its vertices and faces in, the removed faces (with the corners
+    they had) out; one compiled pass. Slots and corners int32, positions float32."""
+    return int(change_kernel(np.ascontiguousarray(vertex_slots, np.int32),
+                             np.ascontiguousarray(pos32, np.float32).view(np.uint32),
+                             np.ascontiguousarray(face_slots, np.int32), np.ascontiguousarray(face_vert, np.int32),
+                             np.ascontiguousarray(removed_slots, np.int32),
+                             np.ascontiguousarray(removed_vert, np.int32)))

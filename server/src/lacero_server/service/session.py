@@ -29,7 +29,7 @@ from ..mesh.tissue import TissueMesh
 from ..softbody.body import PhysicsParams, SoftBody
 from ..tear.blade import blade_segment
 from ..tear.engine import BladeSample, TearEngine
-from .digest import face_total, vertex_total
+from .digest import change_total, face_total, vertex_total
 from .frames import FrameEncoder
 
 log = logging.getLogger(__name__)
@@ -115,7 +115,7 @@ class Session:
 
     def _build(self) -> None:
         self.mesh = self._make_mesh()
-        self.engine = TearEngine(self.mesh, width=self.width, before_apply=self._before_apply)
+        self.engine = TearEngine(self.mesh, width=self.width)
         lo = self.mesh.vertex_pos[: self.mesh.vertex_count].min(axis=0)
         hi = self.mesh.vertex_pos[: self.mesh.vertex_count].max(axis=0)
         self._centre, self._half, self._size = (lo + hi) / 2, (hi - lo) / 2, float((hi - lo).max())
@@ -135,7 +135,6 @@ class Session:
         self._after_tear = None  # the last tear's StepResult, until the particle map has taken it in
         self._slow_steps = 0
         self.digest = self._full_digest()
-        self._leaving = 0
 
     def _full_digest(self) -> int:
         faces = self.mesh.alive_faces()
@@ -145,10 +144,6 @@ class Session:
     def positions32(self) -> np.ndarray:
         """Every vertex slot as the clients have it (as last sent)."""
         return self.frames.sent32[: self.mesh.vertex_count]
-
-    def _before_apply(self, record) -> None:
-        # the removed faces' terms, while their slots still hold them
-        self._leaving = face_total(record.face_removed, self.mesh.face_vert[record.face_removed])
 
     def corner_rows(self, faces: np.ndarray) -> dict:
         """Per-face rows of the corner attributes a client draws with (UVs, normals), when the tissue has them."""
@@ -309,7 +304,7 @@ class Session:
             return None
         if self.mesh.vertex_count > self.limits.max_vertices:
             self.engine.end_stroke(pose.client)
-            record = None
+            result = None
             err = Error("vertex_cap", f"session {self.id} reached its cap of {self.limits.max_vertices} "
                         "vertices; it tears no more", f"pose/{pose.seq}")
         else:
@@ -320,10 +315,9 @@ class Session:
                 # just before it is torn (a walking model would otherwise be re-indexed every step)
                 self._rebuild_grid()
             result = self.engine.step(BladeSample(tip, end, True), key=pose.client)
-            record = result.record
             err = None
-        self._publish_delta(record, pose)
-        if record is not None and not record.is_empty:
+        self._publish_delta(result, pose)
+        if result is not None and not result.record.is_empty:
             self.torn = True
             self._after_tear = result
         return err
@@ -362,31 +356,33 @@ class Session:
                 self.probes[client] = (p_mesh, pose.radius or PROBE_RADIUS_FRACTION * self._size)
         self.wake()
 
-    def _publish_delta(self, record, pose: Pose) -> None:
+    def _publish_delta(self, result, pose: Pose) -> None:
+        """The delta of one tear step (``result`` None or empty: an empty delta) with the digest after it.
+        Slot arrays go as they are (int32, all >= 0): the encoder writes them as uint32."""
+        record = result.record if result is not None else None
         if record is None or record.is_empty:
             fields = dict(vertex_ids=_EMPTY_U4, vertex_pos=_EMPTY_F4x3, face_removed=_EMPTY_U4,
                           face_ids=_EMPTY_U4, face_vert=_EMPTY_U4x3)
         else:
             pos32 = record.vertex_pos.astype(np.float32)
             self.frames.wrote(record.vertex_ids, pos32)
-            fields = dict(vertex_ids=record.vertex_ids.astype(np.uint32), vertex_pos=pos32,
-                          face_removed=record.face_removed.astype(np.uint32),
-                          face_ids=record.face_ids.astype(np.uint32),
-                          face_vert=record.face_vert.astype(np.uint32))
+            fields = dict(vertex_ids=record.vertex_ids, vertex_pos=pos32, face_removed=record.face_removed,
+                          face_ids=record.face_ids, face_vert=record.face_vert)
             fields.update(self.corner_rows(record.face_ids))
-            entering = dg.add(vertex_total(record.vertex_ids, pos32), face_total(record.face_ids, record.face_vert))
-            self.digest = dg.sub(dg.add(self.digest, entering), self._leaving)
+            self.digest = dg.add(self.digest, change_total(record.vertex_ids, pos32, record.face_ids,
+                                                           record.face_vert, record.face_removed,
+                                                           result.removed_corners))
         self._emit(fields, pose.client, pose.seq, pose.t)
 
     def _emit(self, fields: dict, client: str, pose_seq: int, pose_t: float, moved_ids=_EMPTY_U4,
               moved_pos=_EMPTY_F4x3) -> None:
         received = getattr(self, "_received", None)
         server_us = int((time.perf_counter() - received) * 1e6) if received is not None else 0
-        delta = Delta(self.id, self.seq + 1, self.seq, self.mesh.version, moved_ids=moved_ids,
-                      moved_pos=moved_pos, digest=self.digest, client=client, pose_seq=pose_seq, pose_t=pose_t,
-                      server_us=server_us, **fields)
-        self.seq = delta.seq
-        self._publish(delta.encode())
+        data = Delta.encode_fields(session=self.id, seq=self.seq + 1, prev=self.seq, version=self.mesh.version,
+                                   moved_ids=moved_ids, moved_pos=moved_pos, digest=self.digest, client=client,
+                                   pose_seq=pose_seq, pose_t=pose_t, server_us=server_us, **fields)
+        self.seq += 1
+        self._publish(data)
 
     def reset(self, client: str) -> None:
         """Back to the initial tissue (at rest, tools let go, colliders kept), published as one delta that

@@ -9,8 +9,10 @@ then told about the new faces. A step costs in proportion to the torn region, no
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from numba import njit
@@ -60,11 +62,30 @@ class StepResult:
     defects: int
     root_corners: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int32))
     removed_corners: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int32))
-    plane: np.ndarray | None = None
     lip_slots: np.ndarray = field(default_factory=lambda: _NO_LIPS[0])
     lip_dirs: np.ndarray = field(default_factory=lambda: _NO_LIPS[1])
-    quad: np.ndarray | None = None
     stroke: int = -1
+    #: (tip0, end0, end1, tip1, normal) of the swept quad; plane and quad are made from it when first asked for
+    #: (by the particle map, after the delta is out)
+    sweep: tuple | None = None
+
+    @cached_property
+    def _plane_quad(self):
+        if self.sweep is None:
+            return None, None
+        *corners, n = self.sweep
+        quad = np.array(corners)
+        off = quad @ n
+        quad[2:] -= (off[2:, None] - off[0]) * n  # the second blade projected onto the plane
+        return np.array((n[0], n[1], n[2], off[0])), quad
+
+    @property
+    def plane(self) -> np.ndarray | None:
+        return self._plane_quad[0]
+
+    @property
+    def quad(self) -> np.ndarray | None:
+        return self._plane_quad[1]
 
 
 class TearEngine:
@@ -74,18 +95,16 @@ class TearEngine:
         mesh: the tissue to tear (changed in place, only through change records).
         width: gap width in mesh units; 0 splits the mesh along the cut, > 0 removes the gap.
         tolerances: defaults to :meth:`Tolerances.for_extent` of the mesh.
-        before_apply: called with each change record just before it is applied (the mesh still as it was).
         record_lips: keep the lips of width-0 tears for :meth:`open` (off by default: a long-running session
             would keep them forever).
     """
 
     def __init__(self, mesh: TissueMesh, width: float = 0.0, tolerances: Tolerances | None = None,
-                 before_apply=None, record_lips: bool = False):
+                 record_lips: bool = False):
         if not (width >= 0.0 and np.isfinite(width)):
             raise ValueError(f"width must be a finite number >= 0, got {width!r}")
         self.mesh = mesh
         self.width = float(width)
-        self.before_apply = before_apply
         self.record_lips = record_lips
         self.tol = tolerances or Tolerances.for_extent(mesh.extent())
         faces = mesh.alive_faces()
@@ -149,7 +168,8 @@ class TearEngine:
         stroke.prev = sample
         stroke.box_end = pieces.box_end
         u0 = stroke.length
-        stroke.length += float(np.linalg.norm(pieces.motion))
+        mx, my, mz = pieces.motion.tolist()
+        stroke.length += math.sqrt(mx * mx + my * my + mz * mz)
         return self._tear(pieces, prev, sample, u0, stroke.index)
 
     # -- internals -------------------------------------------------------------------------------------------
@@ -210,8 +230,6 @@ class TearEngine:
             face_root=self._out_froot[:nout].astype(np.int32),
             face_bary=self._out_fbary[:nout].copy(),
         )
-        if self.before_apply is not None:
-            self.before_apply(record)
         root_corners = m.face_vert[record.face_root]
         removed_corners = m.face_vert[removed]
         m.apply(record)
@@ -225,13 +243,8 @@ class TearEngine:
             if self.record_lips:
                 self._lips.append((lip_slots, lip_dirs, stroke, (0.5 * (prev.tip + prev.end),
                                                                  pieces.motion.copy(), u0)))
-        n = pieces.normal
-        quad = np.array([prev.tip, prev.end, sample.end, sample.tip])
-        off = quad @ n
-        plane = np.array((n[0], n[1], n[2], off[0]))
-        quad[2:] -= (off[2:, None] - off[0]) * n  # the second blade projected onto the plane
-        return StepResult(record, defects, root_corners, removed_corners, plane, lip_slots, lip_dirs, quad,
-                          stroke)
+        return StepResult(record, defects, root_corners, removed_corners, lip_slots, lip_dirs, stroke,
+                          (prev.tip, prev.end, sample.end, sample.tip, pieces.normal.copy()))
 
     def rebuild_grid(self) -> None:
         """Re-enter every face at its current position (after the tissue moved) and reset the slack."""

@@ -14,7 +14,7 @@ from .engine import BladeSample, TearEngine
 def warm_up() -> float:
     """Tear a tiny slab with width 0 and with a width, under a soft body that is grabbed, probed and framed,
     the way a session does; return the time it took in milliseconds."""
-    from ..service.digest import face_total, vertex_total
+    from ..service.digest import change_total, face_total, vertex_total
     from ..service.frames import FrameEncoder
     from ..softbody.body import SoftBody
 
@@ -30,7 +30,11 @@ def warm_up() -> float:
             r = engine.step(BladeSample(tip, tip + np.array([0.0, 0.0, 0.01]), True))
             if not r.record.is_empty:
                 soft.after_tear(r, engine.tol.plane)
-                frames.wrote(r.record.vertex_ids, r.record.vertex_pos.astype(np.float32))
+                rec = r.record
+                pos32 = rec.vertex_pos.astype(np.float32)
+                frames.wrote(rec.vertex_ids, pos32)
+                change_total(rec.vertex_ids, pos32, rec.face_ids, rec.face_vert, rec.face_removed,
+                             r.removed_corners)
         engine.open(0.0005)
         soft.grab("warm-up", pos[0], 0.01)
         soft.step(1 / 90, {"warm-up": pos[0] + 0.001}, np.array([[0.0, 0.0, 0.0, 0.005]]))
