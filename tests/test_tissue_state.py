@@ -85,3 +85,29 @@ def test_a_freed_slot_is_taken_again_before_a_fresh_one():
     mesh.apply(gone)
     assert mesh._free[: mesh._nfree].tolist() == [1]
     assert mesh.reserve_faces(2, np.zeros(0, np.int32)).tolist() == [1, 3]
+
+
+def number_reference(out_fvert, out_froot, out_removed, base, face_vert):
+    """The engine's numbering of a plan, one obvious numpy expression per output."""
+    fv = np.where(out_fvert >= 0, out_fvert, base - out_fvert).astype(np.int32)
+    return (fv, out_froot.astype(np.int32), out_removed.astype(np.int32), face_vert[out_froot].astype(np.int32),
+            face_vert[out_removed].astype(np.int32))
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_compiled_numbering_matches_its_twin(seed):
+    from lacero_server.tear.engine import number_kernel, slot_kernel
+
+    rng = np.random.default_rng(seed)
+    face_vert = rng.integers(0, 500, (300, 3)).astype(np.int32)
+    nout, nrem, base = int(rng.integers(0, 40)), int(rng.integers(0, 20)), 499
+    out_fvert = np.where(rng.random((nout, 3)) < 0.3, -rng.integers(1, 30, (nout, 3)),
+                         rng.integers(0, 500, (nout, 3))).astype(np.int64)
+    out_froot = rng.integers(0, 300, nout).astype(np.int64)
+    out_removed = rng.choice(300, nrem, replace=False).astype(np.int64)
+    got = number_kernel(out_fvert, out_froot, out_removed, base, face_vert)
+    for g, want in zip(got, number_reference(out_fvert, out_froot, out_removed, base, face_vert)):
+        assert g.dtype == np.int32 and np.array_equal(g, want)
+    flat = np.empty(3 * nout, np.int32)
+    slot_kernel(out_fvert.reshape(-1), base, flat)
+    assert np.array_equal(flat, got[0].reshape(-1))

@@ -43,9 +43,14 @@ def _array_checker(dtype: str, cols: int):
     floats = dtype == "<f4"
     shape = f"{dtype}{' x' + str(cols) if cols else ''}"
 
+    empty = np.zeros((0, cols) if cols else 0, dtype)
+    empty.flags.writeable = False  # like the views of the message bytes
+
     def check(kind, name, value):
         if not isinstance(value, (bytes, bytearray)):
             raise ProtocolError(f"{kind}.{name} must be binary ({shape})")
+        if not value:
+            return empty
         if len(value) % item:
             raise ProtocolError(f"{kind}.{name} has {len(value)} bytes, not a whole number of {item}-byte rows")
         arr = np.frombuffer(value, dtype=dtype)
@@ -134,7 +139,7 @@ def _encoder(ftype: str):
     """How one field type goes on the wire: arrays as little-endian bytes, numbers as msgpack float 64."""
     if ftype in _ARRAY:
         dtype = _ARRAY[ftype][0]
-        return lambda value: np.ascontiguousarray(value, dtype=dtype).tobytes()
+        return lambda value: np.ascontiguousarray(value, dtype=dtype).tobytes() if len(value) else b""
     if ftype.startswith("vec"):
         return lambda value: None if value is None else [float(x) for x in value]
     if ftype in ("float", "float?"):
@@ -505,64 +510,85 @@ def decode(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES, expect: type[Message
         raise ProtocolError(f"unknown message kind {kind!r}", "unknown_kind")
     if expect is not None and cls is not expect:
         raise ProtocolError(f"expected a {expect.KIND!r} message, got {kind!r}", "unexpected_kind")
-    values = {}
-    defaults = _optional_fields(cls)
+    # the message is filled in directly rather than through the frozen dataclass's __init__ (a setattr per
+    # field): the fields are checked above and the messages have no __post_init__
+    msg = object.__new__(cls)
+    values = msg.__dict__
+    defaults, optional = _defaults(cls), _optional_fields(cls)
     for name, check in _codecs(cls)[0]:
-        if name not in body:
-            if name in defaults:
-                continue
+        if name in body:
+            values[name] = check(kind, name, body[name])
+        elif name in optional:
+            values[name] = defaults[name]()
+        else:
             raise ProtocolError(f"{kind}.{name} is missing")
-        values[name] = check(kind, name, body[name])
-    msg = cls(**values)
-    _validate(msg)
+    validate = _VALIDATORS.get(cls)
+    if validate is not None:
+        validate(msg)
     return msg
 
 
-def _validate(msg: Message) -> None:
-    if isinstance(msg, Pose):
-        if max(abs(c) for c in msg.q) == 0.0:
-            raise ProtocolError("pose.q is a zero quaternion", "bad_pose")
-    if isinstance(msg, Join):
-        if msg.width < 0:
-            raise ProtocolError("join.width must be >= 0")
-        if not msg.blade_length > 0:
-            raise ProtocolError("join.blade_length must be > 0")
-    if isinstance(msg, Control) and msg.op not in Control.OPS:
-        raise ProtocolError(f"control.op must be one of {', '.join(Control.OPS)}, got {msg.op!r}")
-    if isinstance(msg, Control) and msg.op == "set_transform" and msg.transform is None:
-        raise ProtocolError("control.transform is required for set_transform")
-    if isinstance(msg, Control) and msg.op == "place_collider" and (msg.centre is None or msg.radius is None):
-        raise ProtocolError("control.centre and control.radius are required for place_collider")
-    if isinstance(msg, Control) and msg.op in ("place_collider", "remove_collider") and msg.name is None:
-        raise ProtocolError(f"control.name is required for {msg.op}")
-    if isinstance(msg, Control) and msg.radius is not None and not msg.radius > 0:
-        raise ProtocolError("control.radius must be > 0")
-    if isinstance(msg, Control) and msg.op == "seek" and msg.time is None:
-        raise ProtocolError("control.time is required for seek")
-    if isinstance(msg, Pose) and msg.radius < 0:
+def _validate_pose(msg: Pose) -> None:
+    if max(abs(c) for c in msg.q) == 0.0:
+        raise ProtocolError("pose.q is a zero quaternion", "bad_pose")
+    if msg.radius < 0:
         raise ProtocolError("pose.radius must be >= 0", "bad_pose")
-    if isinstance(msg, Frame):
-        if len(msg.ids) and msg.mask:
-            raise ProtocolError("frame has both ids and a mask (one of them must be empty)")
-        if len(msg.q) != len(msg.slots()) or len(msg.exact_pos) != len(msg.exact_ids):
-            raise ProtocolError("frame position rows do not match its ids")
-        if msg.seq != msg.prev + 1:
-            raise ProtocolError("frame.seq must be frame.prev + 1")
-    if isinstance(msg, (Snapshot, Delta)):
-        n = len(msg.face_ids)
-        if len(msg.face_vert) != n:
-            raise ProtocolError(f"{msg.KIND}.face_vert has {len(msg.face_vert)} rows for {n} face ids")
-        for name in ("face_uv", "face_normal"):
-            rows = len(getattr(msg, name))
-            if rows not in (0, n):
-                raise ProtocolError(f"{msg.KIND}.{name} has {rows} rows for {n} face ids (0 or one per face)")
-    if isinstance(msg, Delta):
-        if len(msg.vertex_ids) != len(msg.vertex_pos):
-            raise ProtocolError("delta.vertex_pos rows do not match delta.vertex_ids")
-        if len(msg.moved_ids) != len(msg.moved_pos):
-            raise ProtocolError("delta.moved_pos rows do not match delta.moved_ids")
-        if msg.seq != msg.prev + 1:
-            raise ProtocolError("delta.seq must be delta.prev + 1")
+
+
+def _validate_join(msg: Join) -> None:
+    if msg.width < 0:
+        raise ProtocolError("join.width must be >= 0")
+    if not msg.blade_length > 0:
+        raise ProtocolError("join.blade_length must be > 0")
+
+
+def _validate_control(msg: Control) -> None:
+    if msg.op not in Control.OPS:
+        raise ProtocolError(f"control.op must be one of {', '.join(Control.OPS)}, got {msg.op!r}")
+    if msg.op == "set_transform" and msg.transform is None:
+        raise ProtocolError("control.transform is required for set_transform")
+    if msg.op == "place_collider" and (msg.centre is None or msg.radius is None):
+        raise ProtocolError("control.centre and control.radius are required for place_collider")
+    if msg.op in ("place_collider", "remove_collider") and msg.name is None:
+        raise ProtocolError(f"control.name is required for {msg.op}")
+    if msg.radius is not None and not msg.radius > 0:
+        raise ProtocolError("control.radius must be > 0")
+    if msg.op == "seek" and msg.time is None:
+        raise ProtocolError("control.time is required for seek")
+
+
+def _validate_frame(msg: Frame) -> None:
+    if len(msg.ids) and msg.mask:
+        raise ProtocolError("frame has both ids and a mask (one of them must be empty)")
+    if len(msg.q) != len(msg.slots()) or len(msg.exact_pos) != len(msg.exact_ids):
+        raise ProtocolError("frame position rows do not match its ids")
+    if msg.seq != msg.prev + 1:
+        raise ProtocolError("frame.seq must be frame.prev + 1")
+
+
+def _validate_faces(msg: Snapshot | Delta) -> None:
+    n = len(msg.face_ids)
+    if len(msg.face_vert) != n:
+        raise ProtocolError(f"{msg.KIND}.face_vert has {len(msg.face_vert)} rows for {n} face ids")
+    for name in ("face_uv", "face_normal"):
+        rows = len(getattr(msg, name))
+        if rows not in (0, n):
+            raise ProtocolError(f"{msg.KIND}.{name} has {rows} rows for {n} face ids (0 or one per face)")
+
+
+def _validate_delta(msg: Delta) -> None:
+    _validate_faces(msg)
+    if len(msg.vertex_ids) != len(msg.vertex_pos):
+        raise ProtocolError("delta.vertex_pos rows do not match delta.vertex_ids")
+    if len(msg.moved_ids) != len(msg.moved_pos):
+        raise ProtocolError("delta.moved_pos rows do not match delta.moved_ids")
+    if msg.seq != msg.prev + 1:
+        raise ProtocolError("delta.seq must be delta.prev + 1")
+
+
+#: the checks across fields, per message class (field types are checked while decoding)
+_VALIDATORS = {Pose: _validate_pose, Join: _validate_join, Control: _validate_control, Frame: _validate_frame,
+               Snapshot: _validate_faces, Delta: _validate_delta}
 
 
 IDENTITY = (1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0)

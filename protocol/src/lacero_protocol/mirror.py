@@ -73,38 +73,36 @@ class Mirror:
             raise ProtocolError(f"delta {delta.seq} follows {delta.prev}, the mirror is at {self.seq}", "gap")
         count = self.vertex_count
         vid, mid, rem, fid = delta.vertex_ids, delta.moved_ids, delta.face_removed, delta.face_ids
-        nv = max(count, int(vid.max()) + 1 if len(vid) else 0, int(mid.max()) + 1 if len(mid) else 0)
+        vrows = np.concatenate([vid, mid]) if len(mid) else vid
+        vpos = np.concatenate([delta.vertex_pos, delta.moved_pos]) if len(mid) else delta.vertex_pos
+        nv = max(count, int(vrows.max()) + 1) if len(vrows) else count
         if nv > count:
-            seen = np.zeros(nv - count, bool)
-            for ids in (vid, mid):
-                seen[ids[ids >= count] - count] = True
-            if not seen.all():
-                raise ProtocolError("delta leaves a gap in the vertex slots", "bad_delta")
+            new = vrows[vrows >= count]
+            # the server writes new slots in increasing order: then their number alone shows there is no gap
+            if len(new) != nv - count or (len(new) > 1 and not (new[1:] > new[:-1]).all()):
+                seen = np.zeros(nv - count, bool)
+                seen[new - count] = True
+                if not seen.all():
+                    raise ProtocolError("delta leaves a gap in the vertex slots", "bad_delta")
         if len(rem) and (rem.max() >= len(self.face_alive) or not self.face_alive[rem].all()):
             raise ProtocolError("delta removes a face that is not alive", "bad_delta")
         if len(delta.face_vert) and delta.face_vert.max() >= nv:
             raise ProtocolError("delta face refers to a vertex slot that does not exist", "bad_delta")
-        nf = int(fid.max()) + 1 if len(fid) else 0
-        self._grow(nv, nf)
-        # Terms leaving the state: removed faces, old positions of rewritten vertex slots, faces written over
-        # live ones (after the removals). Terms entering: the written vertices and faces.
-        alive_after_removal = self.face_alive.copy() if len(fid) and len(rem) else self.face_alive
-        if len(rem):
-            alive_after_removal[rem] = False
-        vrows = np.concatenate([vid, mid]) if len(mid) else vid
-        vpos = np.concatenate([delta.vertex_pos, delta.moved_pos]) if len(mid) else delta.vertex_pos
+        # Checked: from here on the delta applies. Terms leaving the state: removed faces, old positions of
+        # rewritten vertex slots, faces written over live ones (after the removals). Terms entering: the written
+        # vertices and faces.
+        self._grow(nv, int(fid.max()) + 1 if len(fid) else 0)
+        self.face_alive[rem] = False
         old_v = vrows[vrows < count]
-        over = fid[alive_after_removal[fid]] if len(fid) else fid
+        over = fid[self.face_alive[fid]]
         v_slots = np.concatenate([old_v, vrows])
-        v_pos = np.concatenate([self.positions[old_v], vpos.astype(np.float32)])
+        v_pos = np.concatenate([self.positions[old_v], vpos])
         f_slots = np.concatenate([rem, over, fid])
         f_vert = np.concatenate([self.face_vert[rem], self.face_vert[over], delta.face_vert])
         negative = np.zeros(len(v_slots) + len(f_slots), bool)
         negative[: len(old_v)] = True
         negative[len(v_slots): len(v_slots) + len(rem) + len(over)] = True
         change = dg.signed_total(v_slots, v_pos, f_slots, f_vert, negative)
-        # apply
-        self.face_alive[rem] = False
         self.positions[vrows] = vpos
         self.vertex_count = nv
         self.face_vert[fid] = delta.face_vert

@@ -280,12 +280,12 @@ class Session:
         took, for latency dashboards."""
         self._finish_tear()
         self._received = received
+        # the tip in mesh space, as floats (numpy's call overhead would cost more on a 3-vector)
         if self._identity:
-            p_mesh = np.array(pose.p)
+            p_mesh = pose.p
         else:
-            p_mesh = self._inverse[:3, :3] @ np.asarray(pose.p) + self._inverse[:3, 3]
-        # distance to the bounding box, in floats (numpy's call overhead would cost more on a 3-vector)
-        outside = [max(abs(float(x) - c) - h, 0.0) for x, c, h in zip(p_mesh, self._box[0], self._box[1])]
+            p_mesh = tuple((self._inverse[:3, :3] @ np.asarray(pose.p) + self._inverse[:3, 3]).tolist())
+        outside = [max(abs(x - c) - h, 0.0) for x, c, h in zip(p_mesh, self._box[0], self._box[1])]
         if math.hypot(*outside) > self.limits.max_pose_distance * self._size:
             return Error("bad_pose", f"pose {pose.seq} of {pose.client} is more than "
                          f"{self.limits.max_pose_distance:g} tissue sizes from the tissue", f"pose/{pose.seq}")
@@ -294,7 +294,7 @@ class Session:
                          f"pose/{pose.seq}")
         if pose.tool != "scalpel":
             self.engine.end_stroke(pose.client)
-            self._tool_pose(pose, p_mesh)
+            self._tool_pose(pose, np.array(p_mesh))
             return None
         self.grabbers.pop(pose.client, None)
         self.probes.pop(pose.client, None)

@@ -214,24 +214,20 @@ class TearEngine:
         self.defects += defects
         if nout == 0 and nrem == 0:
             return StepResult(ChangeRecord.empty(m.version), defects)
-        removed = self._out_removed[:nrem].astype(np.int32)
-        vids = m.reserve_vertices(nnew)
-        fids = m.reserve_faces(nout, removed)
-        base = m.vertex_count - 1  # the kernel numbers its k-th new vertex -k-1; it goes to slot vids[k]
-        fv = np.empty((nout, 3), np.int32)
-        slot_kernel(self._out_fvert[:nout].reshape(-1), base, fv.reshape(-1))
+        base = m.vertex_count - 1  # the kernel numbers its k-th new vertex -k-1; it goes to slot base + 1 + k
+        fv, froot, removed, root_corners, removed_corners = number_kernel(
+            self._out_fvert[:nout], self._out_froot[:nout], self._out_removed[:nrem], base, m.face_vert)
         record = ChangeRecord(
             version=m.version + 1,
-            vertex_ids=vids,
+            vertex_ids=m.reserve_vertices(nnew),
             vertex_pos=self._out_vpos[:nnew].copy(),
             face_removed=removed,
-            face_ids=fids,
+            face_ids=m.reserve_faces(nout, removed),
             face_vert=fv,
-            face_root=self._out_froot[:nout].astype(np.int32),
+            face_root=froot,
             face_bary=self._out_fbary[:nout].copy(),
         )
-        root_corners = m.face_vert[record.face_root]
-        removed_corners = m.face_vert[removed]
+        fids = record.face_ids
         m.apply(record)
         self.grid.insert(m.vertex_pos, m.face_vert, m.face_alive, fids)
         lip_slots, lip_dirs = _NO_LIPS
@@ -303,6 +299,33 @@ def slot_kernel(local, base, out):
     for i in range(local.shape[0]):
         v = local[i]
         out[i] = v if v >= 0 else base - v
+
+
+@njit(cache=True, nogil=True)
+def number_kernel(out_fvert, out_froot, out_removed, base, face_vert):
+    """The plan's faces in the record's terms, in one pass: corners as vertex slots (see :func:`slot_kernel`),
+    roots and removed faces as int32, and the corners the roots and the removed faces have now (before the
+    record is applied)."""
+    nout = out_fvert.shape[0]
+    nrem = out_removed.shape[0]
+    fv = np.empty((nout, 3), np.int32)
+    froot = np.empty(nout, np.int32)
+    root_corners = np.empty((nout, 3), np.int32)
+    removed = np.empty(nrem, np.int32)
+    removed_corners = np.empty((nrem, 3), np.int32)
+    for i in range(nout):
+        r = out_froot[i]
+        froot[i] = r
+        for k in range(3):
+            v = out_fvert[i, k]
+            fv[i, k] = v if v >= 0 else base - v
+            root_corners[i, k] = face_vert[r, k]
+    for i in range(nrem):
+        f = out_removed[i]
+        removed[i] = f
+        for k in range(3):
+            removed_corners[i, k] = face_vert[f, k]
+    return fv, froot, removed, root_corners, removed_corners
 
 
 def timed_steps(engine: TearEngine, samples) -> list[float]:
