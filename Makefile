@@ -49,9 +49,12 @@ $(UV_STAMP):
 
 # The project venv. Re-synced only when the lock or a pyproject changes
 # (or .venv/ was deleted); otherwise `make setup` is a no-op.
-$(SETUP_STAMP): $(UV_STAMP) uv.lock $(PYPROJECTS)
-	@echo "==> uv sync --frozen into $(VENV)/"
-	@$(UV) sync --frozen --python $(PYTHON)
+# --compile-bytecode writes every installed module's .pyc now: a process start then reads bytecode instead
+# of compiling numba's, trimesh's and numpy's sources (about 1 s of the server's start where
+# PYTHONDONTWRITEBYTECODE is set, as on CI runners, so Python never caches them itself).
+$(SETUP_STAMP): $(UV_STAMP) uv.lock $(PYPROJECTS) Makefile
+	@echo "==> uv sync --frozen --compile-bytecode into $(VENV)/"
+	@$(UV) sync --frozen --compile-bytecode --python $(PYTHON)
 	@test -x $(VENV)/bin/lacero-server && test -x $(VENV)/bin/lacero-sim || { \
 	  echo "error: console scripts missing from $(VENV)/bin after sync" >&2; exit 1; }
 	@touch $@
