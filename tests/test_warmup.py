@@ -74,3 +74,15 @@ def test_a_skinned_session_after_warm_up_compiles_nothing_new():
     finally:
         s.stop()
     assert {f.__name__: len(f.signatures) for f in ENTRY_POINTS} == before
+
+
+def test_warm_up_leaves_trimesh_unimported():
+    """trimesh takes 0.4 s to import: the server imports it when it first reads or writes a file, not to start."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from lacero_server.service import server; from lacero_server.tear.warmup import warm_up; "
+            "warm_up(); print(sorted(m for m in sys.modules if m.split('.')[0] == 'trimesh'))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"

@@ -17,11 +17,17 @@ import os
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh
 
 from .tissue import TissueMesh
+
+if TYPE_CHECKING:
+    import trimesh
+
+# trimesh (0.4 s to import) is imported where a file is read or written, not with this module: a server that
+# serves the default tissue, or has not been asked for a file yet, starts without it.
 
 PART = "part"
 
@@ -39,6 +45,8 @@ class LoadedMesh:
 
 
 def _corner_attributes(tm: trimesh.Trimesh) -> dict:
+    import trimesh
+
     attrs = {}
     faces = tm.faces
     if "vertex_normals" in tm._cache:  # the file carried normals (trimesh would otherwise compute them)
@@ -66,6 +74,8 @@ def weld(vertex_pos: np.ndarray, face_vert: np.ndarray) -> tuple[np.ndarray, np.
 
 def load_mesh(path: str | Path) -> LoadedMesh:
     """Read any mesh file trimesh reads (obj, ply, stl, off, glb, ...) as a welded TissueMesh."""
+    import trimesh
+
     path = Path(path)
     if not path.is_file():
         raise MeshError(f"{path}: no such mesh file")
@@ -153,6 +163,8 @@ def _unweld(vertex_pos, face_vert, corner: dict):
 
 
 def _to_trimesh(pos, faces, attrs, like: trimesh.Trimesh | None):
+    import trimesh
+
     kwargs = {}
     if "normal" in attrs:
         kwargs["vertex_normals"] = attrs["normal"]
@@ -168,6 +180,8 @@ def _to_trimesh(pos, faces, attrs, like: trimesh.Trimesh | None):
 def save_mesh(loaded: LoadedMesh, mesh: TissueMesh, out: str | Path) -> None:
     """Write ``mesh`` (torn from ``loaded``) to ``out`` in the format of its suffix, atomically: either the
     whole file appears or nothing does."""
+    import trimesh
+
     out = Path(out)
     vpos, fvert, corner, _ = mesh.compact()
     if loaded.scene is None:
