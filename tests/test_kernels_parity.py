@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from lacero_server.mesh.default_tissue import slab
 from lacero_server.mesh.tissue import TissueMesh
@@ -113,3 +114,90 @@ def test_pieces_kernel_region_is_the_swept_quad():
     # a point beyond the second blade, or below the tip path, is outside
     for x in (np.array([0.02, 0.004, 0.01]), np.array([0.005, 0.001, -0.005])):
         assert (cons[:, :3] @ x - cons[:, 3]).max() > 0
+
+
+# -- Steiner points ----------------------------------------------------------------------------------------------
+
+
+def reference_min_angle_sine(a, b, c):
+    """Sine of the smallest angle of triangle abc, from its three angles."""
+    angles = []
+    for o, p, q in ((a, b, c), (b, c, a), (c, a, b)):
+        u, v = p - o, q - o
+        angles.append(np.arccos(np.clip(u @ v / (np.linalg.norm(u) * np.linalg.norm(v)), -1.0, 1.0)))
+    return float(np.sin(min(angles)))
+
+
+def reference_fan_quality(poly, s):
+    """Smallest sine of the smallest angle over the fan (P_i, P_i+1, S), or -1 if a fan face is not counter-clockwise
+    (S outside the polygon's kernel)."""
+    worst = 1.0
+    for i in range(len(poly)):
+        a, b = poly[i], poly[(i + 1) % len(poly)]
+        if (a[0] - s[0]) * (b[1] - s[1]) - (a[1] - s[1]) * (b[0] - s[0]) <= 0.0:
+            return -1.0
+        worst = min(worst, reference_min_angle_sine(np.append(a, 0.0), np.append(b, 0.0), np.append(s, 0.0)))
+    return worst
+
+
+def reference_best_steiner(poly, n=400):
+    """The best fan's quality by brute force: every point of a fine grid over the polygon's bounding box."""
+    lo, hi = poly.min(0), poly.max(0)
+    x, y = np.meshgrid(np.linspace(lo[0], hi[0], n), np.linspace(lo[1], hi[1], n))
+    s = np.stack([x.ravel(), y.ravel()], 1)
+    worst = np.ones(len(s))
+    for i in range(len(poly)):
+        a, b = poly[i] - s, poly[(i + 1) % len(poly)] - s  # the fan face (P_i, P_i+1, S) seen from S
+        cross = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+        sides = np.stack([np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1),
+                          np.full(len(s), np.linalg.norm(poly[(i + 1) % len(poly)] - poly[i]))], 1)
+        # the smallest angle is opposite the shortest side: sine = twice the area * shortest / product of sides
+        q = np.where(cross > 0.0, cross * sides.min(1) / np.maximum(sides.prod(1), 1e-300), -1.0)
+        worst = np.minimum(worst, q)
+    return float(worst.max())
+
+
+def steiner_polygons():
+    """Cavities like the ones a tear leaves: a short side or a vertex near a long side, and a few random convex
+    and star-shaped polygons."""
+    rng = np.random.default_rng(11)
+    out = [np.array([[0.0, 0.0], [1.0, 0.0], [0.6, 0.012]]),                      # a vertex near a long side
+           np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 0.02], [0.97, 0.04], [0.0, 0.03]]),
+           np.array([[0.0, 0.0], [0.05, -0.01], [1.0, 0.0], [0.5, 0.4], [0.04, 0.015]])]
+    for _ in range(5):
+        k = int(rng.integers(3, 8))
+        ang = np.sort(rng.uniform(0, 2 * np.pi, k))
+        r = rng.uniform(0.4, 1.0, k)
+        out.append(np.stack([r * np.cos(ang), r * np.sin(ang)], 1))
+    return out
+
+
+def test_steiner_quality_kernels_match_their_references():
+    from lacero_server.tear import kernels
+    rng = np.random.default_rng(12)
+    for _ in range(200):
+        a, b, c = rng.normal(size=(3, 3))
+        assert kernels._sin_min_angle(a, b, c) == pytest.approx(reference_min_angle_sine(a, b, c), rel=1e-9)
+    for poly in steiner_polygons():
+        k = len(poly)
+        le = np.linalg.norm(np.roll(poly, -1, axis=0) - poly, axis=1)
+        for s in rng.uniform(poly.min(0), poly.max(0), size=(50, 2)):
+            q, _ = kernels._fan_quality(poly[:, 0].copy(), poly[:, 1].copy(), le, k, s[0], s[1])
+            assert q == pytest.approx(reference_fan_quality(poly, s), rel=1e-9, abs=1e-12)
+
+
+def test_steiner_point_is_as_good_as_a_brute_force_search():
+    from lacero_server.tear import kernels
+    for poly in steiner_polygons():
+        k = len(poly)
+        le = np.linalg.norm(np.roll(poly, -1, axis=0) - poly, axis=1)
+        scratch = [np.empty(k + 5) for _ in range(4)]
+        q, sx, sy = kernels._place_steiner(poly[:, 0].copy(), poly[:, 1].copy(), le, k, *scratch)
+        ref = reference_best_steiner(poly)
+        # the point is in the kernel, its quality is what it claims, and a grid point does little better: the
+        # compass search ends on a step of 1e-3 of the kernel's size, and on a ridge of the max-min (where two
+        # fan faces tie) none of its eight directions may climb; measured 0.947 of the grid's best on the third
+        # polygon, 0.9997 or better on the others
+        assert q == pytest.approx(reference_fan_quality(poly, np.array([sx, sy])), rel=1e-9)
+        assert q > 0.0
+        assert q >= 0.93 * ref

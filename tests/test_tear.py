@@ -208,10 +208,12 @@ def test_random_strokes_keep_every_invariant():
                 tip = np.asarray(pnt) - 0.5 * length * axis
                 engine.step(BladeSample(tip, tip + length * axis, True))
             engine.end_stroke()
-        # Known gap: a crossing just beyond the snap cap from a long edge can leave a face under 1 degree
-        # (see test_no_new_slivers_where_snapping_cannot_reach). Measured: 1 on the sphere and the thin plate,
-        # 12 on the creased box after six random strokes; the bound keeps that from growing unnoticed.
-        assert_valid(mesh, pos, faces, new_slivers=12)
+        # Known gap: a cut that ends or crosses within a few snap caps of the long edge of a thin face (one an
+        # earlier step made, whose corners are fixed for this one) leaves pieces no Steiner point inside that
+        # face can mend, or crosses an edge at under 1 degree (a corner no triangulation can widen). Measured
+        # after six random strokes: 1 on the sphere, 3 on the creased box, 0 on the thin plate (before Steiner
+        # points: 1, 12, 2); the bound keeps that from growing unnoticed.
+        assert_valid(mesh, pos, faces, new_slivers=3)
         assert_original_vertices_unmoved(mesh, pos)
         assert engine.defects == 0
 
@@ -242,7 +244,7 @@ def test_destructive_curved_tear_is_mitred_without_jags():
     w = 0.002
     path = curved_path(46)
     mesh, engine, _ = tear(pos, faces, vertical_stroke(path, -0.004, 0.02), width=w)
-    p, f = assert_valid(mesh, pos, faces, new_slivers=2)  # known gap, see the strict xfail test
+    p, f = assert_valid(mesh, pos, faces)
     b = lips(mesh, faces)
     # every edge vertex of the hole is w/2 from the stroke's polyline (no overlaps, no wedges), or on a cap
     poly = np.array(path)
@@ -371,9 +373,9 @@ def shared_stroke(name, x_frac):
 SHARED = [("bunny_3365.obj", -0.27), ("bunny_3365_closed.obj", -0.27), ("spot.obj", 0.0)]
 
 
-@pytest.mark.xfail(strict=True, reason="known gap: on meshes with edges far longer than the snap cap "
-                   "(0.0009 of the extent), a crossing just beyond the cap leaves faces under 1 degree")
 def test_no_new_slivers_where_snapping_cannot_reach():
+    """The bunny's edges reach 86 mm, 127x the snap cap: crossings just beyond the cap from a vertex or an edge
+    leave polygons no triangulation of their vertices keeps above 1 degree; Steiner points mend them."""
     pos, faces, samples = shared_stroke("bunny_3365.obj", -0.27)
     mesh, _, _ = tear(pos, faces, samples)
     assert_valid(mesh, pos, faces)
@@ -383,9 +385,19 @@ def test_no_new_slivers_where_snapping_cannot_reach():
 @pytest.mark.parametrize("width", [0.0, 0.004])
 def test_shared_models_tear_cleanly(name, x_frac, width):
     pos, faces, samples = shared_stroke(name, x_frac)
-    mesh, engine, _ = tear(pos, faces, samples, width=width)
-    # the bunny's edges reach 86 mm, 127x the snap cap: see the strict xfail test below
-    assert_valid(mesh, pos, faces, new_slivers=max(2, mesh.face_count // 500))
+    # the input's corner positions as an attribute: interpolated with the faces' barycentric coordinates, they
+    # must give the corners' positions back (Steiner points included), and every coordinate lies in [0, 1]
+    mesh, engine, records = tear(pos, faces, samples, width=width, corner_attr={"xyz": pos[faces]})
+    live_faces = mesh.alive_faces()
+    assert np.allclose(mesh.corner_attr["xyz"][live_faces], mesh.vertex_pos[mesh.face_vert[live_faces]],
+                       rtol=0, atol=1e-12 * engine.tol.extent)
+    bary = np.concatenate([r.face_bary for r in records if len(r.face_bary)])
+    assert bary.min() >= -1e-12 and bary.max() <= 1 + 1e-12
+    # Known gap at width 0.004: one face under 1 degree on either bunny (2 before Steiner points). It is cut
+    # from a face of 2 degrees that an earlier step left beside the gap, a few snap caps from that face's long
+    # edge, and is too narrow there for a point inside it to help; a destructive tear adds Steiner points for
+    # slivers only (see kernels.py), as more of them beside the gap would sit on the next step's planes.
+    assert_valid(mesh, pos, faces, new_slivers=1 if width > 0 and name.startswith("bunny") else 0)
     assert engine.defects == 0
     assert mesh.face_count != len(faces) or width == 0.0
     assert boundary_edge_count(live(mesh)[1]) > boundary_edge_count(faces)

@@ -18,6 +18,10 @@ region). Pieces are applied one after the other, each with the same elementary, 
    nearby vertex or edge of the sub-face they fall in); then every chord is made a chain of mesh edges,
    walking across faces when a chord is not an edge yet, and the chain's edges are marked cut.
 
+Uncut diagonals inside one input face are then flipped where that widens the smallest angle, and where no
+triangulation of the vertices there avoids a thin face, a Steiner point inside that face is fanned to the
+polygon of faces around it (see "Steiner points" below).
+
 Width 0 then splits every vertex on a cut edge into one copy per fan of faces that the cut separates:
 interior points of the tear get one vertex per side, its end points stay single (a slit closed at its
 ends), and an existing tear's boundary separates fans by itself, so restarting on or crossing a tear needs no
@@ -386,8 +390,9 @@ def _walk_chord(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_ch
 @njit(cache=True, nogil=True)
 def _apply_piece(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
                  plane, cons, ncons, snap_base, snap_rel, snap_cap, snap_plane,
-                 cut, piece, ncut_box, s):
-    """Cut the local mesh along one piece. Returns the number of defects, or a negative status."""
+                 cut, piece, ncut_box, s, keep_short):
+    """Cut the local mesh along one piece (``keep_short``: a width-0 tear, see step 3 below). Returns the
+    number of defects, or a negative status."""
     nlv = cnt[0]
     nlf = cnt[1]
     # 1. Signed distances, snapped to the plane.
@@ -480,9 +485,13 @@ def _apply_piece(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_c
         u0, u1, j0, j1 = _clip_segment(x1, x2, cons, ncons)
         if u1 - u0 <= 0.0:
             continue
-        # Chords shorter than the snap cap only occur where the region ends (the blade's first or last
-        # position); dropping them ends the tear within the cap, at a vertex the next step starts from.
-        if (u1 - u0) * seg < snap_cap:
+        # A short chord where the region ends (the blade's first or last position) is dropped: that ends the
+        # tear within the cap, at a vertex the next step starts from. A short chord across a thin face between
+        # two edge crossings (a Steiner fan's face, say) is kept by a width-0 tear: its crossings are made for
+        # the neighbouring faces' chords anyway, and without it the cut would have a gap there, a bridge
+        # between the lips. A destructive tear drops it too: the face then goes with the gap or stays by its
+        # centroid, a notch narrower than the chord is short, and no edge shorter than the cap is made.
+        if (u1 - u0) * seg < snap_cap and (not keep_short or j0 >= 0 or j1 >= 0):
             continue
         c = nch
         nch += 1
@@ -652,6 +661,20 @@ def _normal(pa, pb, pc):
 
 
 @njit(cache=True, nogil=True)
+def _partner(lf_v, lf_alive, head, nxt, root, u, v):
+    """The alive face on ``root``'s chain (head/nxt) with directed edge v -> u, the other side of a face's edge
+    u -> v, and the corner that edge starts at; (-1, -1) if there is none."""
+    h = head[root]
+    while h >= 0:
+        if lf_alive[h]:
+            for j in range(3):
+                if lf_v[h, j] == v and lf_v[h, (j + 1) % 3] == u:
+                    return h, j
+        h = nxt[h]
+    return -1, -1
+
+
+@njit(cache=True, nogil=True)
 def _improve_angles(lv_pos, lf_v, lf_alive, lf_root, lf_bary, lf_changed, cnt, cut, ncut, passes):
     """Flip the shared edge of two changed faces cut from the same input face (so the flip keeps the surface
     exactly) when the quad is convex and the flip raises the smaller of their smallest angles."""
@@ -681,23 +704,10 @@ def _improve_angles(lv_pos, lf_v, lf_alive, lf_root, lf_bary, lf_changed, cnt, c
                 u = lf_v[f, i]
                 v = lf_v[f, (i + 1) % 3]
                 a = lf_v[f, (i + 2) % 3]
-                g = -1
-                jg = -1
-                h = head[lf_root[f]]
-                while h >= 0:
-                    if h != f:
-                        for j in range(3):
-                            if lf_v[h, j] == v and lf_v[h, (j + 1) % 3] == u:
-                                g = h
-                                jg = j
-                        if g >= 0:
-                            break
-                    h = nxt[h]
+                g, jg = _partner(lf_v, lf_alive, head, nxt, lf_root[f], u, v)
                 if g < 0:
                     continue
                 if _is_cut_nb(nb, nnb, cut, ncut, u, v):
-                    continue
-                if g < 0:
                     continue
                 b = lf_v[g, (jg + 2) % 3]
                 if a == b:
@@ -752,6 +762,409 @@ def _improve_angles(lv_pos, lf_v, lf_alive, lf_root, lf_bary, lf_changed, cnt, c
 
 
 # ----------------------------------------------------------------------------------------------------------
+# Quality: Steiner points where no triangulation of the existing vertices avoids a face under 1 degree.
+#
+# A crossing just beyond the snap distance from a vertex or an edge, on a mesh whose edges are much longer than
+# that distance, leaves a polygon (bounded by root edges and cut edges, which may not change) that has a short
+# side or a vertex close to a long side: every triangulation of its vertices has an angle of about d / L. A
+# vertex inside it, fanned to the polygon's sides, brings that to about sqrt(d / L). The polygon (the
+# *cavity*) is grown from the sliver across uncut edges to faces of the same root, so the new vertex lies
+# inside that root's triangle, on no cut edge and no root edge (no T-junction, and no face outside the
+# touched ones changes); it is placed where the fan's smallest angle is largest.
+#
+# A face of one step is a root of the next, and a later cut through a root of 1-2 degrees leaves pieces too
+# narrow for any point inside it to help. So a width-0 tear (whose next step continues through the faces this
+# one made) also refits its faces under 3 degrees, where a fan raises the cavity's smallest angle by half.
+# A destructive tear removes the faces along its path, so it refits slivers only: more Steiner points beside
+# the gap would sit next to the planes the next step cuts along.
+
+_SIN_1DEG = 0.01745240643728351  # sin(1 degree): a face whose smallest angle has a smaller sine is a sliver
+_SIN_OK = _SIN_1DEG * (1.0 + 1e-6)  # what a fan's faces must reach to count as no sliver
+_SIN_GOOD = 0.05233595624294383  # sin(3 degrees): a cavity whose fan reaches this is not grown further
+_SIN_FIX = 0.05233595624294383  # sin(3 degrees): a width-0 tear refits its faces thinner than this
+_GAIN = 1.5  # how much a fan must raise the smallest sine of the faces it replaces
+_CAV_FACES = 6  # most faces one cavity takes
+_CAV_VERTS = _CAV_FACES + 2
+_MAX_STEINER = 16  # most Steiner points one step inserts
+_SEARCH_ITERS = 48
+_SEARCH_GAIN = 1e-9  # the relative gain a step of the search must make
+_DIR_X = np.array([1.0, 0.7071067811865476, 0.0, -0.7071067811865476, -1.0, -0.7071067811865476, 0.0,
+                   0.7071067811865476])
+_DIR_Y = np.array([0.0, 0.7071067811865476, 1.0, 0.7071067811865476, 0.0, -0.7071067811865476, -1.0,
+                   -0.7071067811865476])
+
+
+@njit(cache=True, nogil=True)
+def _sin_min_angle(pa, pb, pc):
+    """Sine of the smallest angle of triangle abc (0 for a degenerate one). The smallest angle lies opposite
+    the shortest edge, between the two longer ones, so its sine is twice the area over their product."""
+    ux = pb[0] - pa[0]
+    uy = pb[1] - pa[1]
+    uz = pb[2] - pa[2]
+    vx = pc[0] - pa[0]
+    vy = pc[1] - pa[1]
+    vz = pc[2] - pa[2]
+    wx = pc[0] - pb[0]
+    wy = pc[1] - pb[1]
+    wz = pc[2] - pb[2]
+    lu = np.sqrt(ux * ux + uy * uy + uz * uz)
+    lv = np.sqrt(vx * vx + vy * vy + vz * vz)
+    lw = np.sqrt(wx * wx + wy * wy + wz * wz)
+    lmin = min(lu, min(lv, lw))
+    if lmin <= 0.0:
+        return 0.0
+    cx = uy * vz - uz * vy
+    cy = uz * vx - ux * vz
+    cz = ux * vy - uy * vx
+    return np.sqrt(cx * cx + cy * cy + cz * cz) * lmin / (lu * lv * lw)
+
+
+@njit(cache=True, nogil=True)
+def _fan_quality(px, py, le, k, sx, sy):
+    """Smallest sine of the smallest angle over the fan (P_i, P_i+1, S) of polygon P (2-D, counter-clockwise,
+    side lengths le), and how many of its faces fall short of _SIN_OK; -1 if a face is not counter-clockwise."""
+    worst = 1.0
+    nbad = 0
+    for i in range(k):
+        j = i + 1 if i + 1 < k else 0
+        ax = px[i] - sx
+        ay = py[i] - sy
+        bx = px[j] - sx
+        by = py[j] - sy
+        cr = ax * by - ay * bx
+        if cr <= 0.0:
+            return -1.0, k
+        la = np.sqrt(ax * ax + ay * ay)
+        lb = np.sqrt(bx * bx + by * by)
+        lc = le[i]
+        q = cr * min(la, min(lb, lc)) / (la * lb * lc)
+        if q < _SIN_OK:
+            nbad += 1
+        if q < worst:
+            worst = q
+    return worst, nbad
+
+
+@njit(cache=True, nogil=True)
+def _place_steiner(px, py, le, k, ax, ay, bx, by):
+    """The point S of polygon P's kernel where the fan's smallest angle is largest: start at the middle of the
+    kernel (the polygon's bounding box clipped by each side's inner half-plane) and climb by compass search
+    (each face's smallest angle has convex superlevel sets in S, so their minimum has no false peak).
+    Returns (quality as in _fan_quality, S); quality -1 when the kernel is empty."""
+    xmin = px[0]
+    xmax = px[0]
+    ymin = py[0]
+    ymax = py[0]
+    for i in range(1, k):
+        xmin = min(xmin, px[i])
+        xmax = max(xmax, px[i])
+        ymin = min(ymin, py[i])
+        ymax = max(ymax, py[i])
+    ax[0] = xmin
+    ay[0] = ymin
+    ax[1] = xmax
+    ay[1] = ymin
+    ax[2] = xmax
+    ay[2] = ymax
+    ax[3] = xmin
+    ay[3] = ymax
+    n = 4
+    for i in range(k):
+        j = i + 1 if i + 1 < k else 0
+        ex = px[j] - px[i]
+        ey = py[j] - py[i]
+        m = 0
+        for a in range(n):
+            b = a + 1 if a + 1 < n else 0
+            da = ex * (ay[a] - py[i]) - ey * (ax[a] - px[i])
+            db = ex * (ay[b] - py[i]) - ey * (ax[b] - px[i])
+            if da >= 0.0:
+                bx[m] = ax[a]
+                by[m] = ay[a]
+                m += 1
+            if (da >= 0.0) != (db >= 0.0):
+                t = da / (da - db)
+                bx[m] = ax[a] + t * (ax[b] - ax[a])
+                by[m] = ay[a] + t * (ay[b] - ay[a])
+                m += 1
+        n = m
+        if n < 3:
+            return -1.0, 0.0, 0.0
+        for a in range(n):
+            ax[a] = bx[a]
+            ay[a] = by[a]
+    # Start at the kernel's area centroid, not the mean of its corners: clipping repeats a corner that lies on
+    # a clipping line in one rounding and not in another, which would move a mean (and the point found).
+    xmin = ax[0]
+    xmax = ax[0]
+    ymin = ay[0]
+    ymax = ay[0]
+    area = 0.0
+    cx = 0.0
+    cy = 0.0
+    for a in range(n):
+        b = a + 1 if a + 1 < n else 0
+        w = ax[a] * ay[b] - ax[b] * ay[a]
+        area += w
+        cx += (ax[a] + ax[b]) * w
+        cy += (ay[a] + ay[b]) * w
+        xmin = min(xmin, ax[a])
+        xmax = max(xmax, ax[a])
+        ymin = min(ymin, ay[a])
+        ymax = max(ymax, ay[a])
+    if area <= 1e-12 * (xmax - xmin) * (ymax - ymin):
+        return -1.0, 0.0, 0.0  # the kernel is (nearly) a point or a segment: no room for a point
+    sx = cx / (3.0 * area)
+    sy = cy / (3.0 * area)
+    best, _ = _fan_quality(px, py, le, k, sx, sy)
+    h = 0.25 * max(xmax - xmin, ymax - ymin)
+    hmin = 1e-3 * h
+    last = 0
+    for _ in range(_SEARCH_ITERS):
+        moved = False
+        for t in range(8):
+            d = (last + t) & 7
+            cx = sx + h * _DIR_X[d]
+            cy = sy + h * _DIR_Y[d]
+            q, _ = _fan_quality(px, py, le, k, cx, cy)
+            # A move must gain more than rounding: the fan's quality is flat along some directions (a ray
+            # from a corner whose angle is the smallest), where a comparison of equal values would go either
+            # way on inputs that differ in the last bit (a transformed copy of the mesh), and so would the point.
+            if q > best + _SEARCH_GAIN * abs(best):
+                best = q
+                sx = cx
+                sy = cy
+                last = d
+                moved = True
+                break
+        if moved:
+            h *= 1.5
+        else:
+            h *= 0.5
+            if h < hmin:
+                break
+    return best, sx, sy
+
+
+@njit(cache=True, nogil=True)
+def _fix_sliver(f, rpos, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, head, nxt,
+                nb, nnb, cut, ncut, poly, pbary, cav, bpoly, bbary, bcav, px, py, le, ax, ay, bx, by):
+    """Grow cavities from thin face f, find the best Steiner point of each, and fan the best one around its
+    point if no fan face is under 1 degree and the fan raises the smallest sine of the faces it replaces by
+    _GAIN. Returns 1 if a point was inserted, 0 if not, or a negative status on a full buffer."""
+    root = lf_root[f]
+    # the root's plane: origin at its corner 0, axis e1 along its edge 01, e2 in the plane (faces counter-
+    # clockwise about the root's normal are counter-clockwise in (e1, e2))
+    o = rpos[0]
+    e1 = rpos[1] - o
+    l01 = np.sqrt(_dot(e1, e1))
+    nrm = _normal(rpos[0], rpos[1], rpos[2])
+    ln = np.sqrt(_dot(nrm, nrm))
+    if l01 <= 0.0 or ln <= 0.0:
+        return 0
+    for c in range(3):
+        e1[c] /= l01
+        nrm[c] /= ln
+    e2 = np.array([nrm[1] * e1[2] - nrm[2] * e1[1], nrm[2] * e1[0] - nrm[0] * e1[2],
+                   nrm[0] * e1[1] - nrm[1] * e1[0]])
+    k = 3
+    for i in range(3):
+        poly[i] = lf_v[f, i]
+        for c in range(3):
+            pbary[i, c] = lf_bary[f, i, c]
+    cav[0] = f
+    ncav = 1
+    cmin = _sin_min_angle(lv_pos[lf_v[f, 0]], lv_pos[lf_v[f, 1]], lv_pos[lf_v[f, 2]])
+    best_q = -1.0
+    bk = 0
+    bsx = 0.0
+    bsy = 0.0
+    # breadth first over the cavity's faces; the sliver's own sides are tried longest first
+    order = np.empty(3, np.int64)
+    qi = 0
+    done = False
+    while qi < ncav and not done:
+        c0 = cav[qi]
+        for j in range(3):
+            order[j] = j
+        if qi == 0:
+            ls = np.empty(3)
+            for j in range(3):
+                ls[j] = _dist(lv_pos[lf_v[c0, j]], lv_pos[lf_v[c0, (j + 1) % 3]])
+            for a in range(3):
+                for b in range(2 - a):
+                    if ls[order[b]] < ls[order[b + 1]]:
+                        t = order[b]
+                        order[b] = order[b + 1]
+                        order[b + 1] = t
+        for jj in range(3):
+            if ncav >= _CAV_FACES:
+                done = True
+                break
+            j = order[jj]
+            u = lf_v[c0, j]
+            v = lf_v[c0, (j + 1) % 3]
+            # the side must still be on the polygon (not made interior by a face added since)
+            i = -1
+            for m in range(k):
+                if poly[m] == u and poly[(m + 1) % k] == v:
+                    i = m
+                    break
+            if i < 0 or _is_cut_nb(nb, nnb, cut, ncut, u, v):
+                continue
+            g, jg = _partner(lf_v, lf_alive, head, nxt, root, u, v)
+            if g < 0:
+                continue  # a root edge, or a face that is gone
+            w = lf_v[g, (jg + 2) % 3]
+            dup = False
+            for m in range(k):
+                if poly[m] == w:
+                    dup = True
+                    break
+            if dup:
+                continue  # the polygon would touch itself or enclose a vertex
+            for m in range(k, i + 1, -1):
+                poly[m] = poly[m - 1]
+                for c in range(3):
+                    pbary[m, c] = pbary[m - 1, c]
+            poly[i + 1] = w
+            for c in range(3):
+                pbary[i + 1, c] = lf_bary[g, (jg + 2) % 3, c]
+            k += 1
+            cav[ncav] = g
+            ncav += 1
+            cmin = min(cmin, _sin_min_angle(lv_pos[lf_v[g, 0]], lv_pos[lf_v[g, 1]], lv_pos[lf_v[g, 2]]))
+            for m in range(k):
+                p = lv_pos[poly[m]]
+                px[m] = (p[0] - o[0]) * e1[0] + (p[1] - o[1]) * e1[1] + (p[2] - o[2]) * e1[2]
+                py[m] = (p[0] - o[0]) * e2[0] + (p[1] - o[1]) * e2[1] + (p[2] - o[2]) * e2[2]
+            for m in range(k):
+                m1 = m + 1 if m + 1 < k else 0
+                le[m] = np.sqrt((px[m1] - px[m]) ** 2 + (py[m1] - py[m]) ** 2)
+            q, sx, sy = _place_steiner(px, py, le, k, ax, ay, bx, by)
+            if q <= 0.0:
+                continue
+            if q < _SIN_OK or q < _GAIN * cmin:
+                continue
+            if q > best_q + _SEARCH_GAIN * abs(best_q):  # a larger cavity often ties: keep the smaller
+                best_q = q
+                bk = k
+                bsx = sx
+                bsy = sy
+                for m in range(k):
+                    bpoly[m] = poly[m]
+                    for c in range(3):
+                        bbary[m, c] = pbary[m, c]
+                for m in range(ncav):
+                    bcav[m] = cav[m]
+            if q >= _SIN_GOOD:
+                done = True
+                break
+        qi += 1
+    if best_q < 0.0:
+        return 0
+    # the point, by its barycentric coordinates in the root (so it lies in the root's triangle exactly)
+    x2 = _dot(rpos[2] - o, e1)
+    y2 = _dot(rpos[2] - o, e2)
+    b2 = bsy / y2
+    b1 = (bsx - b2 * x2) / l01
+    b0 = 1.0 - b1 - b2
+    x = np.empty(3)
+    for c in range(3):
+        x[c] = b0 * rpos[0, c] + b1 * rpos[1, c] + b2 * rpos[2, c]
+    xv = _new_vertex(lv_pos, lv_glob, cnt, x)
+    if xv < 0:
+        return FULL_VERTICES
+    nc = bk - 2
+    for i in range(bk):
+        j = i + 1 if i + 1 < bk else 0
+        if i < nc:
+            g = bcav[i]
+        else:
+            g = _new_face(lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, bcav[0], 0, 0, 0)
+            if g < 0:
+                return FULL_FACES
+            nxt[g] = head[root]
+            head[root] = g
+        lf_v[g, 0] = bpoly[i]
+        lf_v[g, 1] = bpoly[j]
+        lf_v[g, 2] = xv
+        for c in range(3):
+            lf_bary[g, 0, c] = bbary[i, c]
+            lf_bary[g, 1, c] = bbary[j, c]
+        lf_bary[g, 2, 0] = b0
+        lf_bary[g, 2, 1] = b1
+        lf_bary[g, 2, 2] = b2
+        lf_changed[g] = True
+    return 1
+
+
+@njit(cache=True, nogil=True)
+def _fix_slivers(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
+                 lf_changed, cnt, cut, ncut, sin_fix):
+    """Insert Steiner points (see above) for the changed faces whose smallest angle has a sine under
+    ``sin_fix`` and whose root is no sliver. Costs one pass over the faces when there is no such face. Returns
+    0, or a negative status on a full buffer."""
+    nlf = cnt[1]
+    nsl = 0
+    for f in range(nlf):
+        if lf_alive[f] and lf_changed[f]:
+            if _sin_min_angle(lv_pos[lf_v[f, 0]], lv_pos[lf_v[f, 1]], lv_pos[lf_v[f, 2]]) < sin_fix:
+                nsl += 1
+    if nsl == 0:
+        return 0
+    nb, nnb = _cut_neighbours(cut, ncut, cnt[0])
+    # alive changed faces chained per root; new faces are pushed on as they are made
+    nroot = cand.shape[0]
+    head = np.full(nroot, -1, np.int64)
+    nxt = np.full(lf_v.shape[0], -1, np.int64)
+    for f in range(nlf):
+        if lf_alive[f] and lf_changed[f]:
+            nxt[f] = head[lf_root[f]]
+            head[lf_root[f]] = f
+    rpos = np.empty((3, 3))
+    poly = np.empty(_CAV_VERTS, np.int64)
+    pbary = np.empty((_CAV_VERTS, 3))
+    cav = np.empty(_CAV_FACES, np.int64)
+    bpoly = np.empty(_CAV_VERTS, np.int64)
+    bbary = np.empty((_CAV_VERTS, 3))
+    bcav = np.empty(_CAV_FACES, np.int64)
+    px = np.empty(_CAV_VERTS)
+    py = np.empty(_CAV_VERTS)
+    le = np.empty(_CAV_VERTS)
+    ax = np.empty(_CAV_VERTS + 5)
+    ay = np.empty(_CAV_VERTS + 5)
+    bx = np.empty(_CAV_VERTS + 5)
+    by = np.empty(_CAV_VERTS + 5)
+    inserted = 0
+    for _ in range(2):
+        nlf = cnt[1]
+        before = inserted
+        for f in range(nlf):
+            if not lf_alive[f] or not lf_changed[f]:
+                continue
+            if _sin_min_angle(lv_pos[lf_v[f, 0]], lv_pos[lf_v[f, 1]], lv_pos[lf_v[f, 2]]) >= sin_fix:
+                continue
+            rf = cand[lf_root[f]]
+            for i in range(3):
+                for c in range(3):
+                    rpos[i, c] = vertex_pos[face_vert[rf, i], c]
+            if _sin_min_angle(rpos[0], rpos[1], rpos[2]) < _SIN_1DEG:
+                continue  # the input face is a sliver itself
+            if inserted >= _MAX_STEINER:
+                return 0
+            r = _fix_sliver(f, rpos, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
+                            head, nxt, nb, nnb, cut, ncut, poly, pbary, cav, bpoly, bbary, bcav, px, py, le,
+                            ax, ay, bx, by)
+            if r < 0:
+                return r
+            inserted += r
+        if inserted == before:
+            break
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------------------
 # Splitting vertices along cut edges (width 0).
 
 
@@ -787,7 +1200,8 @@ def _cut_neighbours(cut, ncut, nlv):
 
 @njit(cache=True, nogil=True)
 def _is_cut_nb(nb, nnb, cut, ncut, a, b):
-    if nnb[a] < 0:
+    # a vertex made after the table (a Steiner point) is not in it: look it up the slow way
+    if a >= nnb.shape[0] or nnb[a] < 0:
         return _is_cut(cut, ncut, a, b)
     for i in range(nnb[a]):
         if nb[a, i] == b:
@@ -1024,7 +1438,7 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
     for p in range(planes.shape[0]):
         r = _apply_piece(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
                          planes[p], cons[p], ncons[p], snap_base, snap_rel, snap_cap, snap_plane,
-                         cut, p, ncut_box, s)
+                         cut, p, ncut_box, s, nboxes == 0)
         if r < 0:
             counts[STATUS] = r
             return
@@ -1033,6 +1447,12 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
     _improve_angles(lv_pos, lf_v, lf_alive, lf_root, lf_bary, lf_changed, cnt, cut, ncut_box[0], 4)
     nlip_box = np.zeros(1, np.int64)
     if nboxes == 0:
+        # Steiner points before the split: the cavities then see one vertex per cut vertex
+        r = _fix_slivers(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
+                         lf_changed, cnt, cut, ncut_box[0], _SIN_FIX)
+        if r < 0:
+            counts[STATUS] = r
+            return
         r = _split_fans(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, cut, ncut_box[0], planes,
                         out_lip_v, out_lip_dir, nlip_box)
         if r < 0:
@@ -1052,6 +1472,12 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
                     lf_alive[f] = False
                     lf_changed[f] = True
                     break
+        # Steiner points after the removal: cavities are made of faces that stay
+        r = _fix_slivers(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
+                         lf_changed, cnt, cut, ncut_box[0], _SIN_1DEG)
+        if r < 0:
+            counts[STATUS] = r
+            return
 
     # Emit. New local vertices get output numbers in creation order; only referenced ones are kept.
     nlv = cnt[0]
