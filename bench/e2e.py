@@ -22,8 +22,11 @@ Steps:
    with a payload of the typical delta size, a replay of ``long`` on the default tissue, a replay of a generated
    continuous tear across bunny_3365's back. Interleaving keeps a change in machine load from skewing the
    ratios. Round trips are concatenated over the rounds.
-4. Replay figures: ``lacero-sim replay --json`` reports only percentiles, so per mesh we take the median of the
-   runs' p50s and the max of their p99s (and of their maxima); arrival_ms and server_ms likewise.
+4. Replay figures: each replay runs with ``--json --samples``, so per mesh the latency p50 and p99 are taken over
+   all runs' samples pooled, as the round trips are (one replay of bunny_3365 has 91 samples: its own nearest-rank
+   p99 is its maximum, a deeper tail than the raw RTT's p99). The per-run p50s and p99s are kept beside them; for
+   arrival_ms and server_ms, which the report gives only as percentiles, the median of the runs' p50s and the max
+   of their p99s.
 
 The bunny gesture (blade vertical, q = identity, so the tool's +y is the mesh's +y; tip at y = 0.15, blade
 0.35 long; x = -0.2 + 0.02 sin(20 z), z from -0.01 to 0.17 in 2 mm steps at 90 Hz, one inactive sample at
@@ -263,7 +266,7 @@ def run_ping(endpoint: str, size: int, count: int, warmup: int) -> dict:
 
 
 def run_replay(endpoint: str, gesture: str, session: str, mesh: str | None, timeout: float = 60.0) -> dict:
-    cmd = [str(_exe("lacero-sim")), "replay", gesture, "-e", endpoint, "--json", "--session", session,
+    cmd = [str(_exe("lacero-sim")), "replay", gesture, "-e", endpoint, "--json", "--samples", "--session", session,
            "--client", CLIENT_ID, "--join-timeout", "20"]
     if mesh:
         cmd += ["--mesh", mesh]
@@ -326,7 +329,8 @@ def bunny_gesture_lines() -> list[str]:
 
 
 def combine(reports: list[dict], join_snapshot_bytes: int) -> dict:
-    """Median of the runs' p50s, max of their p99s and maxima; totals per run; mean delta size per run."""
+    """Latency percentiles over the runs' samples pooled; for arrival and server time (percentiles only in the
+    reports) the median of the runs' p50s and the max of their p99s; totals per run; mean delta size per run."""
     def med(key, sub):
         return round(statistics.median(r[key][sub] for r in reports), 3)
 
@@ -334,11 +338,15 @@ def combine(reports: list[dict], join_snapshot_bytes: int) -> dict:
         return round(max(r[key][sub] for r in reports), 3)
 
     sizes = [(r["bytes_down"] - join_snapshot_bytes) / r["deltas"] if r["deltas"] else None for r in reports]
+    pooled = [x for r in reports for x in r["latency_samples_ms"]]
     return {
         "runs": len(reports),
-        "combined_as": "median of per-run p50s; max of per-run p99s and maxima",
-        "latency_ms": {"p50": med("latency_ms", "p50"), "p99": mx("latency_ms", "p99"),
-                       "max": mx("latency_ms", "max")},
+        "combined_as": "latency: nearest rank over all runs' samples pooled; arrival, server: median of per-run "
+                       "p50s, max of per-run p99s",
+        "latency_ms": {"p50": round(common.nearest_rank(pooled, 50), 3),
+                       "p99": round(common.nearest_rank(pooled, 99), 3), "max": mx("latency_ms", "max"),
+                       "n": len(pooled), "median_of_run_p50s": med("latency_ms", "p50"),
+                       "max_of_run_p99s": mx("latency_ms", "p99")},
         "arrival_ms": {"p50": med("arrival_ms", "p50"), "p99": mx("arrival_ms", "p99")},
         "server_ms": {"p50": med("server_ms", "p50"), "p99": mx("server_ms", "p99")},
         "per_run_latency_ms": [r["latency_ms"] for r in reports],
@@ -443,8 +451,8 @@ def build_table(res: dict) -> tuple[list, dict]:
         if not m:
             continue
         lat = m["latency_ms"]
-        info(f"{label}: latency p50 (median of {m['runs']} runs)", fmt(lat["p50"]))
-        info(f"{label}: latency p99 (max of {m['runs']} runs)", fmt(lat["p99"]))
+        info(f"{label}: latency p50 ({m['runs']} runs pooled, n={lat['n']})", fmt(lat["p50"]))
+        info(f"{label}: latency p99 ({m['runs']} runs pooled, n={lat['n']})", fmt(lat["p99"]))
         info(f"{label}: latency max", fmt(lat["max"]))
         info(f"{label}: arrival p50 / p99", f"{m['arrival_ms']['p50']:.3f} / {m['arrival_ms']['p99']:.3f} ms")
         info(f"{label}: server p50 / p99", f"{m['server_ms']['p50']:.3f} / {m['server_ms']['p99']:.3f} ms")
@@ -485,12 +493,12 @@ def notes(res: dict) -> list[str]:
         m = res.get(tag)
         if not m:
             continue
-        n = min(m["active_poses"])
-        k = max(1, math.ceil(0.99 * n))
-        if k == n:
-            out.append(f"{tag}: each replay has {n} latency samples, so its nearest-rank p99 is its maximum; the "
-                       f"p99 figure is the largest of {sum(m['active_poses'])} samples, while the raw RTT p99 is "
-                       f"rank {math.ceil(0.99 * rtt['n'])} of {rtt['n']}")
+        n, lat = min(m["active_poses"]), m["latency_ms"]
+        if max(1, math.ceil(0.99 * n)) == n:
+            out.append(f"{tag}: one replay has {n} latency samples, so its own nearest-rank p99 is its maximum; "
+                       f"the p99 above is rank {math.ceil(0.99 * lat['n'])} of the {lat['n']} pooled samples (the "
+                       f"raw RTT p99 is rank {math.ceil(0.99 * rtt['n'])} of {rtt['n']}); the largest per-run p99 "
+                       f"was {lat['max_of_run_p99s']:.3f} ms")
         if any(c != 0 for c in m["exit_codes"]):
             out.append(f"{tag}: lacero-sim replay exit codes {m['exit_codes']}")
         if len(m["digests_after"]) > 1:

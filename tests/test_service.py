@@ -112,7 +112,7 @@ def test_server_and_client_in_separate_processes(tmp_path):
                                   "--client", "headset-1", "--speed", "4", "--out", str(out), "--json"],
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path),
                 subprocess.Popen([str(SIM_EXE), "replay", "curved", "-e", endpoint, "--session", "M",
-                                  "--mesh", "ball.obj", "--speed", "4", "--json"],
+                                  "--mesh", "ball.obj", "--speed", "4", "--json", "--samples"],
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path.parent)]
         outputs = []
         try:
@@ -131,6 +131,11 @@ def test_server_and_client_in_separate_processes(tmp_path):
         assert on_ball["session"] == "M" and on_ball["vertices"] >= 642
         assert on_ball["deltas"] == on_ball["active_poses"] == active_count("curved")
         assert on_ball["mismatches"] == on_ball["missing"] == 0 and on_ball["digest_full_check"] is True
+        # --samples: one latency per answered scalpel pose, and the report's percentiles are theirs
+        samples = on_ball["latency_samples_ms"]
+        assert len(samples) == on_ball["deltas"] and min(samples) > 0
+        assert max(samples) == pytest.approx(on_ball["latency_ms"]["max"], abs=1e-3)
+        assert "latency_samples_ms" not in report
         active = active_count("straight")
         assert report["session"] == "S" and report["client"] == "headset-1"
         assert report["poses"] == len(gestures.load("straight").samples)

@@ -1,7 +1,7 @@
 """``lacero-sim``: a simulated headset that replays recorded gestures against a Lacero server.
 
 Commands:
-    replay GESTURE [--session ID] [--mesh PATH] [--width W] [--speed X] [--json] [zenoh flags]
+    replay GESTURE [--session ID] [--mesh PATH] [--width W] [--speed X] [--json [--samples]] [zenoh flags]
     demo [--out-dir DIR]   start a server, replay the curved incision and a grab on the default tissue, show the
                            result
 """
@@ -45,6 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds to keep retrying the join (default 30)")
     r.add_argument("--out", type=Path, help="write the mirror as an OBJ file at the end")
     r.add_argument("--json", action="store_true", help="print the report as one JSON object, last line")
+    r.add_argument("--samples", action="store_true",
+                   help="add every scalpel pose's latency (ms, in arrival order) to the report as latency_samples_ms")
     add_zenoh_arguments(r)
     r.set_defaults(connect_default=[DEFAULT_ENDPOINT])
 
@@ -114,6 +116,8 @@ def run_replay(args) -> tuple[int, dict | None]:
             print(f"lacero-sim replay: {exc}", file=sys.stderr)
             client.close()
             return 1, None
+        if getattr(args, "samples", False):
+            report["latency_samples_ms"] = [round(x, 4) for x in replayer.stats.latency_ms]
         if args.out:
             replayer.mirror.write_obj(args.out)
             report["out"] = str(args.out)
