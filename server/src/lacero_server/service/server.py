@@ -280,7 +280,10 @@ class Server:
             session.stop()
             log.info("session %s closed", sid)
         if pub is not None:
-            pub.undeclare()
+            try:
+                pub.undeclare()
+            except Exception as exc:  # zenoh may have dropped it already; the session is gone either way, and
+                log.warning("session %s: undeclaring its publisher failed: %s", sid, exc)  # close() goes on
         return session
 
     def _expiry_loop(self) -> None:
