@@ -118,9 +118,8 @@ def boundary_edge_count(faces):
 def assert_valid(mesh: TissueMesh, pos_in, faces_in, extent=None, new_slivers=0):
     """The invariants of any torn mesh against its input.
 
-    ``new_slivers`` is how many more faces with an angle under 1 degree than the input had are tolerated: 0
-    (the contract) everywhere the engine meets it; the few tests that pass more say why, and a strict xfail
-    test keeps the gap visible.
+    ``new_slivers`` is how many more faces with an angle under 1 degree than the input had are tolerated: 0,
+    the contract, which every test asks for now; a test that passes more must say why.
     """
     pos, faces = live(mesh)
     assert len(faces) > 0

@@ -201,3 +201,103 @@ def test_steiner_point_is_as_good_as_a_brute_force_search():
         assert q == pytest.approx(reference_fan_quality(poly, np.array([sx, sy])), rel=1e-9)
         assert q > 0.0
         assert q >= 0.93 * ref
+
+
+def reference_cap_params(a, u, v, sd):
+    """Where to try the point on edge uv for the cap with widest corner a: the foot of a's perpendicular, then
+    at 1, 4 and 16 times a's height (at least sd) either side of it, clamped to sd from the ends, repeats
+    dropped."""
+    e = v - u
+    length = np.linalg.norm(e)
+    if length < 2 * sd:
+        return []
+    foot = (a - u) @ e / length
+    step = max(np.linalg.norm((a - u) - foot * e / length), sd)
+    out = []
+    for k in (0, -1, 1, -4, 4, -16, 16):
+        t = min(max(foot + k * step, sd), length - sd) / length
+        if t not in out:
+            out.append(t)
+    return out
+
+
+def test_cap_kernels_match_their_references():
+    from lacero_server.tear import kernels
+    rng = np.random.default_rng(13)
+    ts = np.empty(len(kernels._CAP_OFFSETS))
+    for _ in range(200):
+        u, v = rng.normal(size=(2, 3))
+        a = u + rng.uniform(-0.2, 1.2) * (v - u) + rng.normal(scale=rng.choice([1e-3, 0.05, 0.5]), size=3)
+        sd = rng.choice([1e-3, 0.02, 0.3, 2.0])
+        n = kernels._cap_params(a, u, v, sd, ts)
+        np.testing.assert_allclose(ts[:n], reference_cap_params(a, u, v, sd), rtol=1e-12, atol=1e-12)
+    for _ in range(300):
+        tri = rng.normal(size=(3, 3))
+        tri[2] = tri[0] + rng.uniform(0.0, 1.0) * (tri[1] - tri[0]) + rng.normal(scale=rng.choice([1e-3, 0.03, 1.0]),
+                                                                                 size=3)
+        lim = np.sin(np.radians(rng.choice([1.0, 3.0, 30.0])))
+        q = reference_min_angle_sine(*tri)
+        expect = (q < np.sin(np.radians(1.0))) * kernels._THIN_WEIGHT + (q < lim)
+        assert kernels._thin_score(*tri, lim) == expect
+
+
+def test_a_cap_beside_a_thin_root_is_split_on_its_long_edge():
+    """The bunny's last sliver (width 0.004, step 77), in the plane: a cut edge along the chain 469-3848-3844
+    leaves the cap (3848, 469, 1599) of 0.92 degrees in a root of 1.97; the long edge 469-1599 is shared with a
+    face of another root. No point inside the root mends it; the split of 469-1599 and a flip do."""
+    from lacero_server.tear import kernels
+    xy = {469: (0.0, 0.0), 1599: (38.75, 0.0), 3844: (6.54, 1.11), 3848: (3.36, 0.57), 9: (20.0, -30.0)}
+    ids = list(xy)
+    loc = {g: i for i, g in enumerate(ids)}
+    cap = 1e-3
+    nv, nf = 16, 16
+    lv_pos = np.zeros((nv, 3))
+    for g, (x, y) in xy.items():
+        lv_pos[loc[g]] = (x * cap, y * cap, 0.0)
+    lv_glob = np.full(nv, -1, np.int64)
+    lv_glob[:len(ids)] = ids
+    roots = [np.array([lv_pos[loc[g]] for g in (469, 1599, 3844)]), np.array([lv_pos[loc[g]] for g in (469, 9, 1599)])]
+    tris = [((3848, 469, 1599), 0), ((3844, 3848, 1599), 0), ((469, 9, 1599), 1)]
+    lf_v = np.zeros((nf, 3), np.int64)
+    lf_alive = np.zeros(nf, np.bool_)
+    lf_root = np.zeros(nf, np.int64)
+    lf_tag = np.zeros(nf, np.int64)
+    lf_bary = np.zeros((nf, 3, 3))
+    lf_changed = np.zeros(nf, np.bool_)
+
+    def bary(p, r):
+        m = np.stack([r[1] - r[0], r[2] - r[0]], 1)[:2]
+        b12 = np.linalg.solve(m, (p - r[0])[:2])
+        return np.array([1 - b12.sum(), b12[0], b12[1]])
+
+    for f, (tri, r) in enumerate(tris):
+        lf_v[f] = [loc[g] for g in tri]
+        lf_alive[f] = True
+        lf_root[f] = lf_tag[f] = r
+        lf_changed[f] = r == 0
+        lf_bary[f] = [bary(lv_pos[loc[g]], roots[r]) for g in tri]
+    cnt = np.array([len(ids), len(tris)], np.int64)
+    cut = np.array([[loc[3848], loc[469], 0], [loc[3844], loc[3848], 0]], np.int64)
+    assert reference_min_angle_sine(*lv_pos[lf_v[0]]) < kernels._SIN_1DEG
+    area = lambda t: 0.5 * np.cross(t[1] - t[0], t[2] - t[0])[2]
+    area_in = sum(area(lv_pos[lf_v[f]]) for f in range(len(tris)))
+    r = kernels._fix_caps(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, 2,
+                          0.05 * cap, 0.05, cap, kernels._SIN_1DEG, np.zeros((0, 4)), 0.0)
+    assert r == 0
+    fa = np.flatnonzero(lf_alive[:cnt[1]])
+    faces = lf_v[fa]
+    assert min(reference_min_angle_sine(*lv_pos[f]) for f in faces) > kernels._SIN_1DEG
+    assert cnt[0] == len(ids) + 1  # one point, on the edge 469-1599
+    p = lv_pos[len(ids)]
+    assert abs(p[1]) < 1e-15 and 0 < p[0] < 38.75 * cap
+    # a manifold, consistently oriented patch over the same area, every corner where its root's coordinates say
+    _, count = edge_counts(faces)
+    assert count.max() <= 2
+    directed = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    assert len(np.unique(directed, axis=0)) == len(directed)
+    assert sum(area(lv_pos[f]) for f in faces) == pytest.approx(area_in, rel=1e-12)
+    for f in fa:
+        assert area(lv_pos[lf_v[f]]) > 0
+        r = roots[lf_root[f]]
+        assert lf_bary[f].min() >= -1e-12
+        np.testing.assert_allclose(lf_bary[f] @ r, lv_pos[lf_v[f]], atol=1e-15)

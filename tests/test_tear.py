@@ -208,12 +208,11 @@ def test_random_strokes_keep_every_invariant():
                 tip = np.asarray(pnt) - 0.5 * length * axis
                 engine.step(BladeSample(tip, tip + length * axis, True))
             engine.end_stroke()
-        # Known gap: a cut that ends or crosses within a few snap caps of the long edge of a thin face (one an
-        # earlier step made, whose corners are fixed for this one) leaves pieces no Steiner point inside that
-        # face can mend, or crosses an edge at under 1 degree (a corner no triangulation can widen). Measured
-        # after six random strokes: 1 on the sphere, 3 on the creased box, 0 on the thin plate (before Steiner
-        # points: 1, 12, 2); the bound keeps that from growing unnoticed.
-        assert_valid(mesh, pos, faces, new_slivers=3)
+        # A cut that ends or crosses within a few snap caps of the long edge of a thin face (one an earlier step
+        # made, whose corners are fixed for this one) leaves pieces no Steiner point inside that face mends: the
+        # long edge is split then (see kernels.py, "caps"). Before that, 1 on the sphere and 3 on the creased
+        # box remained (before Steiner points: 1, 12, 2 with the thin plate).
+        assert_valid(mesh, pos, faces)
         assert_original_vertices_unmoved(mesh, pos)
         assert engine.defects == 0
 
@@ -393,11 +392,10 @@ def test_shared_models_tear_cleanly(name, x_frac, width):
                        rtol=0, atol=1e-12 * engine.tol.extent)
     bary = np.concatenate([r.face_bary for r in records if len(r.face_bary)])
     assert bary.min() >= -1e-12 and bary.max() <= 1 + 1e-12
-    # Known gap at width 0.004: one face under 1 degree on either bunny (2 before Steiner points). It is cut
-    # from a face of 2 degrees that an earlier step left beside the gap, a few snap caps from that face's long
-    # edge, and is too narrow there for a point inside it to help; a destructive tear adds Steiner points for
-    # slivers only (see kernels.py), as more of them beside the gap would sit on the next step's planes.
-    assert_valid(mesh, pos, faces, new_slivers=1 if width > 0 and name.startswith("bunny") else 0)
+    # At width 0.004 a face under 1 degree was left on either bunny until caps were split (see kernels.py): it
+    # is cut from a face of 2 degrees an earlier step left beside the gap, a few snap caps from that face's long
+    # edge, too narrow there for a point inside it to help.
+    assert_valid(mesh, pos, faces)
     assert engine.defects == 0
     assert mesh.face_count != len(faces) or width == 0.0
     assert boundary_edge_count(live(mesh)[1]) > boundary_edge_count(faces)

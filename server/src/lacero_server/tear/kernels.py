@@ -20,7 +20,8 @@ region). Pieces are applied one after the other, each with the same elementary, 
 
 Uncut diagonals inside one input face are then flipped where that widens the smallest angle, and where no
 triangulation of the vertices there avoids a thin face, a Steiner point inside that face is fanned to the
-polygon of faces around it (see "Steiner points" below).
+polygon of faces around it (see "Steiner points" below), or one on its long edge splits both faces there (see
+"caps" below).
 
 Width 0 then splits every vertex on a cut edge into one copy per fan of faces that the cut separates:
 interior points of the tear get one vertex per side, its end points stay single (a slit closed at its
@@ -146,6 +147,16 @@ def _face_edge_slot(lf_v, f, a, b):
         if (u == a and w == b) or (u == b and w == a):
             return i
     return -1
+
+
+@njit(cache=True, nogil=True)
+def _opposite(lf_v, f, x):
+    """The corner of face f at vertex x and the next two corners' vertices (the edge opposite x, in the face's
+    order); corner -1 if x is not one of f's corners."""
+    for i in range(3):
+        if lf_v[f, i] == x:
+            return i, lf_v[f, (i + 1) % 3], lf_v[f, (i + 2) % 3]
+    return -1, -1, -1
 
 
 @njit(cache=True, nogil=True)
@@ -337,14 +348,9 @@ def _walk_chord(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_ch
         for f in range(nlf):
             if not lf_alive[f]:
                 continue
-            ic = -1
-            for i in range(3):
-                if lf_v[f, i] == cur:
-                    ic = i
+            ic, u, w = _opposite(lf_v, f, cur)
             if ic < 0:
                 continue
-            u = lf_v[f, (ic + 1) % 3]
-            w = lf_v[f, (ic + 2) % 3]
             su = plane[0] * lv_pos[u, 0] + plane[1] * lv_pos[u, 1] + plane[2] * lv_pos[u, 2] - plane[3]
             sw = plane[0] * lv_pos[w, 0] + plane[1] * lv_pos[w, 1] + plane[2] * lv_pos[w, 2] - plane[3]
             if su * sw > 0.0:
@@ -675,14 +681,59 @@ def _partner(lf_v, lf_alive, head, nxt, root, u, v):
 
 
 @njit(cache=True, nogil=True)
+def _cross(pa, pb, pc):
+    """(pb - pa) x (pc - pa) as a tuple (no allocation, unlike _normal)."""
+    return ((pb[1] - pa[1]) * (pc[2] - pa[2]) - (pb[2] - pa[2]) * (pc[1] - pa[1]),
+            (pb[2] - pa[2]) * (pc[0] - pa[0]) - (pb[0] - pa[0]) * (pc[2] - pa[2]),
+            (pb[0] - pa[0]) * (pc[1] - pa[1]) - (pb[1] - pa[1]) * (pc[0] - pa[0]))
+
+
+@njit(cache=True, nogil=True)
+def _flip_improves(pu, pv, pa, pb):
+    """Whether flipping edge uv of faces (u, v, a) and (v, u, b) to ab keeps the surface (the quad is convex)
+    and raises the smaller of their smallest angles."""
+    n0 = _cross(pu, pv, pa)
+    n1 = _cross(pu, pb, pa)
+    n2 = _cross(pb, pv, pa)
+    if n1[0] * n0[0] + n1[1] * n0[1] + n1[2] * n0[2] <= 0.0 or n2[0] * n0[0] + n2[1] * n0[1] + n2[2] * n0[2] <= 0.0:
+        return False  # not convex: the flip would fold the surface
+    old = max(_min_angle_cos(pu, pv, pa), _min_angle_cos(pv, pu, pb))
+    new = max(_min_angle_cos(pu, pb, pa), _min_angle_cos(pb, pv, pa))
+    return new < old - 1e-9
+
+
+@njit(cache=True, nogil=True)
+def _flip(lf_v, lf_bary, f, i, g, jg):
+    """Flip face f's edge u -> v (from its corner i) with face g (v -> u from its corner jg): f = (u, b, a) and
+    g = (b, v, a), where a and b are the faces' third corners; barycentric coordinates go with the corners."""
+    u = lf_v[f, i]
+    v = lf_v[f, (i + 1) % 3]
+    a = lf_v[f, (i + 2) % 3]
+    b = lf_v[g, (jg + 2) % 3]
+    for k in range(3):
+        bu = lf_bary[f, i, k]
+        bv = lf_bary[f, (i + 1) % 3, k]
+        ba = lf_bary[f, (i + 2) % 3, k]
+        bb = lf_bary[g, (jg + 2) % 3, k]
+        lf_bary[f, 0, k] = bu
+        lf_bary[f, 1, k] = bb
+        lf_bary[f, 2, k] = ba
+        lf_bary[g, 0, k] = bb
+        lf_bary[g, 1, k] = bv
+        lf_bary[g, 2, k] = ba
+    lf_v[f, 0] = u
+    lf_v[f, 1] = b
+    lf_v[f, 2] = a
+    lf_v[g, 0] = b
+    lf_v[g, 1] = v
+    lf_v[g, 2] = a
+
+
+@njit(cache=True, nogil=True)
 def _improve_angles(lv_pos, lf_v, lf_alive, lf_root, lf_bary, lf_changed, cnt, cut, ncut, passes):
     """Flip the shared edge of two changed faces cut from the same input face (so the flip keeps the surface
     exactly) when the quad is convex and the flip raises the smaller of their smallest angles."""
     nlf = cnt[1]
-    bu = np.empty(3)
-    bb = np.empty(3)
-    bv = np.empty(3)
-    ba = np.empty(3)
     nb, nnb = _cut_neighbours(cut, ncut, cnt[0])
     # changed faces chained per root, so a face's partner across an edge is looked for among a few faces
     nroot = 0
@@ -724,37 +775,9 @@ def _improve_angles(lv_pos, lf_v, lf_alive, lf_root, lf_bary, lf_changed, cnt, c
                 # and then the quad is not strictly convex, which the test below rejects)
                 if dup:
                     continue
-                pu = lv_pos[u]
-                pv = lv_pos[v]
-                pa = lv_pos[a]
-                pb = lv_pos[b]
-                n0 = _normal(pu, pv, pa)
-                n1 = _normal(pu, pb, pa)
-                n2 = _normal(pb, pv, pa)
-                if _dot(n1, n0) <= 0.0 or _dot(n2, n0) <= 0.0:
-                    continue  # not convex: the flip would fold the surface
-                old = max(_min_angle_cos(pu, pv, pa), _min_angle_cos(pv, pu, pb))
-                new = max(_min_angle_cos(pu, pb, pa), _min_angle_cos(pb, pv, pa))
-                if new >= old - 1e-9:
+                if not _flip_improves(lv_pos[u], lv_pos[v], lv_pos[a], lv_pos[b]):
                     continue
-                for k in range(3):
-                    bu[k] = lf_bary[f, i, k]
-                    bv[k] = lf_bary[f, (i + 1) % 3, k]
-                    ba[k] = lf_bary[f, (i + 2) % 3, k]
-                    bb[k] = lf_bary[g, (jg + 2) % 3, k]
-                lf_v[f, 0] = u
-                lf_v[f, 1] = b
-                lf_v[f, 2] = a
-                lf_v[g, 0] = b
-                lf_v[g, 1] = v
-                lf_v[g, 2] = a
-                for k in range(3):
-                    lf_bary[f, 0, k] = bu[k]
-                    lf_bary[f, 1, k] = bb[k]
-                    lf_bary[f, 2, k] = ba[k]
-                    lf_bary[g, 0, k] = bb[k]
-                    lf_bary[g, 1, k] = bv[k]
-                    lf_bary[g, 2, k] = ba[k]
+                _flip(lf_v, lf_bary, f, i, g, jg)
                 flipped += 1
                 break
         if flipped == 0:
@@ -1165,6 +1188,254 @@ def _fix_slivers(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, l
 
 
 # ----------------------------------------------------------------------------------------------------------
+# Quality: a thin face no Steiner point inside its root mends, split on its long edge.
+#
+# A cut that ends or crosses a few snap caps from the long edge of a thin face that an earlier step made (whose
+# corners this step may not move) leaves a *cap*: a face whose widest corner lies close to its long opposite
+# edge, its smallest angle at a corner of that thin root, which a fan from any point inside the root splits
+# further. Its long edge is split instead, both faces on it (whatever their roots: a point on an edge has valid
+# barycentric coordinates in either face, and there is no T-junction; the edge must not be cut and both faces
+# must be in the local mesh), and the edges opposite the new vertex are flipped where that widens the smallest
+# angle, as _improve_angles does: the new vertex gives the thin corner's face a better diagonal. A split keeps
+# the face's angles at the ends of the edge, so a thin one there must have an edge that may flip. The point is
+# tried at the foot of the widest corner and at 1, 4 and 16 times that corner's height (at least the snap
+# distance) on either side of it; the best is kept if it leaves fewer faces under 1 degree, or as many and fewer
+# under the refit threshold (3 degrees at width 0, see above), and none is kept otherwise. At width 0 a point
+# within twice the plane snap of one of the step's planes is not tried: the next step, going on along about the
+# same plane, would take it as lying on its plane and run the cut through it, off the line by up to the snap.
+
+_MAX_CAPS = 4  # most faces one step tries to mend so
+_THIN_WEIGHT = 1 << 20  # a face under 1 degree outweighs any number of faces under sin_fix
+_CAP_OFFSETS = np.array([0.0, -1.0, 1.0, -4.0, 4.0, -16.0, 16.0])
+
+
+@njit(cache=True, nogil=True)
+def _cap_params(pa, pu, pv, sd, out):
+    """Where on segment uv (parameters from u) to try the point for the cap with widest corner a: the foot of
+    a's perpendicular, then at 1, 4 and 16 times a's height (at least sd) on either side of it, each kept at
+    least sd from either end. Returns how many were written to ``out`` (0 if uv is shorter than 2 sd)."""
+    ex = pv[0] - pu[0]
+    ey = pv[1] - pu[1]
+    ez = pv[2] - pu[2]
+    ll = ex * ex + ey * ey + ez * ez
+    elen = np.sqrt(ll)
+    if elen <= 0.0 or elen < 2.0 * sd:
+        return 0
+    wx = pa[0] - pu[0]
+    wy = pa[1] - pu[1]
+    wz = pa[2] - pu[2]
+    foot = (wx * ex + wy * ey + wz * ez) / elen
+    hx = wx - foot * ex / elen
+    hy = wy - foot * ey / elen
+    hz = wz - foot * ez / elen
+    step = max(np.sqrt(hx * hx + hy * hy + hz * hz), sd)
+    n = 0
+    for k in range(_CAP_OFFSETS.shape[0]):
+        d = foot + _CAP_OFFSETS[k] * step
+        if d < sd:
+            d = sd
+        elif d > elen - sd:
+            d = elen - sd
+        t = d / elen
+        dup = False
+        for m in range(n):
+            if out[m] == t:
+                dup = True
+                break
+        if not dup:
+            out[n] = t
+            n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _thin_score(pa, pb, pc, sin_fix):
+    """_THIN_WEIGHT for a face under 1 degree, plus 1 for one under ``sin_fix``."""
+    q = _sin_min_angle(pa, pb, pc)
+    n = 0
+    if q < _SIN_1DEG:
+        n += _THIN_WEIGHT
+    if q < sin_fix:
+        n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _edge_partner(lf_v, lf_alive, nlf, u, v):
+    """The alive local face with directed edge v -> u and the corner that edge starts at; (-1, -1) if none."""
+    for h in range(nlf):
+        if lf_alive[h]:
+            for j in range(3):
+                if lf_v[h, j] == v and lf_v[h, (j + 1) % 3] == u:
+                    return h, j
+    return -1, -1
+
+
+@njit(cache=True, nogil=True)
+def _flippable(lf_v, lf_alive, lf_root, lf_changed, nlf, cut, ncut, f, u, v):
+    """Whether face f's edge u -> v may be flipped at all: uncut, with a changed face of f's root across it."""
+    if _is_cut(cut, ncut, u, v):
+        return False
+    g, _ = _edge_partner(lf_v, lf_alive, nlf, u, v)
+    return g >= 0 and lf_changed[g] and lf_root[g] == lf_root[f]
+
+
+@njit(cache=True, nogil=True)
+def _try_cap(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut, u, v, t,
+             sin_fix):
+    """Split edge uv at t, then flip the edges opposite the new vertex where that raises the smallest angle (as
+    _improve_angles does; every face this changes or makes has the new vertex as a corner). Returns (score of
+    the faces made minus that of the faces they replace, as _thin_score sums it; smallest sine of the faces at
+    the new vertex; whether none of them is thin), or (0, status, False) with a status < 0 on a full buffer."""
+    nlf = cnt[1]
+    before = 0
+    for g in range(nlf):
+        if lf_alive[g] and _face_edge_slot(lf_v, g, u, v) >= 0:
+            before += _thin_score(lv_pos[lf_v[g, 0]], lv_pos[lf_v[g, 1]], lv_pos[lf_v[g, 2]], sin_fix)
+    xv = _split_edge(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, u, v, t)
+    if xv == -1:
+        return 0, float(FULL_FACES), False
+    if xv == -2:
+        return 0, float(FULL_VERTICES), False
+    nlf = cnt[1]
+    for _ in range(8):
+        flipped = False
+        for h in range(nlf):
+            if not lf_alive[h] or not lf_changed[h]:
+                continue
+            ix, p, q = _opposite(lf_v, h, xv)
+            if ix < 0:
+                continue
+            if _is_cut(cut, ncut, p, q):
+                continue
+            g, jg = _edge_partner(lf_v, lf_alive, nlf, p, q)
+            if g < 0 or not lf_changed[g] or lf_root[g] != lf_root[h]:
+                continue
+            b = lf_v[g, (jg + 2) % 3]
+            if b == xv or _has_edge(lf_v, lf_alive, nlf, xv, b):
+                continue
+            if not _flip_improves(lv_pos[p], lv_pos[q], lv_pos[xv], lv_pos[b]):
+                continue
+            before += _thin_score(lv_pos[q], lv_pos[p], lv_pos[b], sin_fix)
+            _flip(lf_v, lf_bary, h, (ix + 1) % 3, g, jg)
+            flipped = True
+        if not flipped:
+            break
+    after = 0
+    worst = 1.0
+    for g in range(nlf):
+        if lf_alive[g] and (lf_v[g, 0] == xv or lf_v[g, 1] == xv or lf_v[g, 2] == xv):
+            after += _thin_score(lv_pos[lf_v[g, 0]], lv_pos[lf_v[g, 1]], lv_pos[lf_v[g, 2]], sin_fix)
+            worst = min(worst, _sin_min_angle(lv_pos[lf_v[g, 0]], lv_pos[lf_v[g, 1]], lv_pos[lf_v[g, 2]]))
+    return after - before, worst, after == 0
+
+
+@njit(cache=True, nogil=True)
+def _fix_caps(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut,
+              snap_base, snap_rel, snap_cap, sin_fix, planes, plane_gap):
+    """Split the long edge of changed faces whose smallest angle has a sine under ``sin_fix`` (see above) where
+    that leaves fewer faces under 1 degree, or else under ``sin_fix``. Costs one pass over the faces when there
+    is no such face. A point closer than ``plane_gap`` to one of the step's (unbounded) planes is not tried: the
+    next step, which goes on about along them, would snap its cut to it. Returns 0, or a negative status on a
+    full buffer."""
+    ts = np.empty(_CAP_OFFSETS.shape[0])
+    tries = 0
+    f = 0
+    while f < cnt[1] and tries < _MAX_CAPS:
+        if not lf_alive[f] or not lf_changed[f]:
+            f += 1
+            continue
+        if _sin_min_angle(lv_pos[lf_v[f, 0]], lv_pos[lf_v[f, 1]], lv_pos[lf_v[f, 2]]) >= sin_fix:
+            f += 1
+            continue
+        # the widest corner a (smallest cosine) and its opposite edge u -> v
+        ia = 0
+        cmin = 2.0
+        for i in range(3):
+            o = lv_pos[lf_v[f, i]]
+            p = lv_pos[lf_v[f, (i + 1) % 3]]
+            q = lv_pos[lf_v[f, (i + 2) % 3]]
+            nu = _dist(p, o)
+            nv = _dist(q, o)
+            if nu <= 0.0 or nv <= 0.0:
+                continue
+            cs = ((p[0] - o[0]) * (q[0] - o[0]) + (p[1] - o[1]) * (q[1] - o[1]) + (p[2] - o[2]) * (q[2] - o[2])) \
+                / (nu * nv)
+            if cs < cmin:
+                cmin = cs
+                ia = i
+        a = lf_v[f, ia]
+        u = lf_v[f, (ia + 1) % 3]
+        v = lf_v[f, (ia + 2) % 3]
+        ff = f
+        f += 1
+        n1 = cnt[1]
+        if _is_cut(cut, ncut, u, v):
+            continue
+        # both faces of the edge must be in the local mesh (else the split would leave a T-junction)
+        g, _ = _edge_partner(lf_v, lf_alive, n1, u, v)
+        if g < 0:
+            continue
+        # the split keeps the face's angles at u and v: a thin one must have a flip that can widen it
+        elen = _dist(lv_pos[u], lv_pos[v])
+        la = _dist(lv_pos[a], lv_pos[u])
+        lb = _dist(lv_pos[a], lv_pos[v])
+        nrm = _normal(lv_pos[a], lv_pos[u], lv_pos[v])
+        twice = np.sqrt(_dot(nrm, nrm))
+        if twice < sin_fix * elen * la and not _flippable(lf_v, lf_alive, lf_root, lf_changed, n1, cut, ncut, ff,
+                                                          a, u):
+            continue  # the angle at u: twice the area over its two sides
+        if twice < sin_fix * elen * lb and not _flippable(lf_v, lf_alive, lf_root, lf_changed, n1, cut, ncut, ff,
+                                                          v, a):
+            continue
+        nt = _cap_params(lv_pos[a], lv_pos[u], lv_pos[v], _snap_dist(elen, snap_base, snap_rel, snap_cap), ts)
+        if nt == 0:
+            continue
+        tries += 1
+        n0 = cnt[0]
+        sv_v = lf_v[:n1].copy()
+        sv_changed = lf_changed[:n1].copy()
+        sv_bary = lf_bary[:n1].copy()
+        best_d = 0
+        best_q = -1.0
+        best_k = -1
+        kept = False
+        for k in range(nt):
+            near = False
+            for pl in range(planes.shape[0]):
+                sp = -planes[pl, 3]
+                for c in range(3):
+                    sp += planes[pl, c] * (lv_pos[u, c] + ts[k] * (lv_pos[v, c] - lv_pos[u, c]))
+                if abs(sp) < plane_gap:
+                    near = True
+            if near:
+                continue
+            dk, qk, clean = _try_cap(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
+                                     cut, ncut, u, v, ts[k], sin_fix)
+            if qk < 0.0:
+                return int(qk)
+            if clean and dk < 0:
+                kept = True  # no thin face at the new vertex: nothing later can do better
+                break
+            if dk < best_d or (dk == best_d and best_k >= 0 and qk > best_q):
+                best_d = dk
+                best_q = qk
+                best_k = k
+            # undo
+            lf_v[:n1] = sv_v
+            lf_changed[:n1] = sv_changed
+            lf_bary[:n1] = sv_bary
+            for h in range(n1, cnt[1]):
+                lf_alive[h] = False
+            cnt[0] = n0
+            cnt[1] = n1
+        if best_k >= 0 and not kept:
+            _try_cap(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut, u, v,
+                     ts[best_k], sin_fix)
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------------------
 # Splitting vertices along cut edges (width 0).
 
 
@@ -1453,6 +1724,11 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
         if r < 0:
             counts[STATUS] = r
             return
+        r = _fix_caps(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut,
+                      ncut_box[0], snap_base, snap_rel, snap_cap, _SIN_FIX, planes, 2.0 * snap_plane)
+        if r < 0:
+            counts[STATUS] = r
+            return
         r = _split_fans(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, cut, ncut_box[0], planes,
                         out_lip_v, out_lip_dir, nlip_box)
         if r < 0:
@@ -1475,6 +1751,11 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
         # Steiner points after the removal: cavities are made of faces that stay
         r = _fix_slivers(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
                          lf_changed, cnt, cut, ncut_box[0], _SIN_1DEG)
+        if r < 0:
+            counts[STATUS] = r
+            return
+        r = _fix_caps(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut,
+                      ncut_box[0], snap_base, snap_rel, snap_cap, _SIN_1DEG, planes, 0.0)
         if r < 0:
             counts[STATUS] = r
             return
