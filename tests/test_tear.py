@@ -12,7 +12,7 @@ from lacero_server.mesh.default_tissue import slab
 from lacero_server.mesh.tissue import TissueMesh
 from lacero_server.tear.engine import BladeSample, TearEngine
 from meshcheck import (assert_original_vertices_unmoved, assert_valid, boundary_edge_count, creased,
-                       edge_counts, icosphere, line, live, shared_model, sheet, tear, thin_sheet,
+                       edge_counts, icosphere, line, live, min_angles_deg, shared_model, sheet, tear, thin_sheet,
                        vertical_stroke)
 
 
@@ -191,30 +191,71 @@ def test_grazing_blade_keeps_the_mesh_valid():
     assert_valid(mesh, pos, faces)
 
 
+RANDOM_MESHES = {"sphere": lambda: icosphere(3, 0.05), "creased": creased, "thin plate": thin_sheet}
+
+
+def random_strokes(mesh_fn, rng, width=0.0, strokes=6):
+    """Six straight strokes in 2 mm steps between random points, each with a random blade direction."""
+    pos, faces = mesh_fn()
+    lo, hi = pos.min(0), pos.max(0)
+    mesh = TissueMesh(pos, faces)
+    engine = TearEngine(mesh, width=width)
+    for _ in range(strokes):
+        a = lo + (hi - lo) * rng.uniform(0.2, 0.8, 3)
+        b = lo + (hi - lo) * rng.uniform(0.2, 0.8, 3)
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        length = float((hi - lo).max())
+        for pnt in line(a, b, 0.002):
+            tip = np.asarray(pnt) - 0.5 * length * axis
+            engine.step(BladeSample(tip, tip + length * axis, True))
+        engine.end_stroke()
+    return mesh, engine, pos, faces
+
+
 def test_random_strokes_keep_every_invariant():
     rng = np.random.default_rng(7)
-    for mesh_fn in (lambda: icosphere(3, 0.05), creased, thin_sheet):
-        pos, faces = mesh_fn()
-        lo, hi = pos.min(0), pos.max(0)
-        mesh = TissueMesh(pos, faces)
-        engine = TearEngine(mesh)
-        for _ in range(6):
-            a = lo + (hi - lo) * rng.uniform(0.2, 0.8, 3)
-            b = lo + (hi - lo) * rng.uniform(0.2, 0.8, 3)
-            axis = rng.normal(size=3)
-            axis /= np.linalg.norm(axis)
-            length = float((hi - lo).max())
-            for pnt in line(a, b, 0.002):
-                tip = np.asarray(pnt) - 0.5 * length * axis
-                engine.step(BladeSample(tip, tip + length * axis, True))
-            engine.end_stroke()
+    for mesh_fn in RANDOM_MESHES.values():
+        mesh, engine, pos, faces = random_strokes(mesh_fn, rng)
         # A cut that ends or crosses within a few snap caps of the long edge of a thin face (one an earlier step
         # made, whose corners are fixed for this one) leaves pieces no Steiner point inside that face mends: the
         # long edge is split then (see kernels.py, "caps"). Before that, 1 on the sphere and 3 on the creased
-        # box remained (before Steiner points: 1, 12, 2 with the thin plate).
+        # box remained (before Steiner points: 1, 12, 2 with the thin plate). Other seeds still leave a few: see
+        # test_random_strokes_over_many_seeds_leave_no_new_slivers.
         assert_valid(mesh, pos, faces)
         assert_original_vertices_unmoved(mesh, pos)
         assert engine.defects == 0
+
+
+def new_slivers(mesh, pos, faces) -> int:
+    p, f = live(mesh)
+    return int((min_angles_deg(p, f) < 1.0).sum()) - int((min_angles_deg(pos, faces) < 1.0).sum())
+
+
+@pytest.mark.parametrize("width", [0.0, 0.002])
+def test_random_strokes_over_many_seeds_keep_every_other_invariant(width):
+    for seed in range(100, 108):
+        rng = np.random.default_rng(seed)
+        for mesh_fn in RANDOM_MESHES.values():
+            mesh, engine, pos, faces = random_strokes(mesh_fn, rng, width)
+            assert_valid(mesh, pos, faces, new_slivers=len(faces))  # slivers: the strict xfail test below
+            if width == 0.0:
+                assert_original_vertices_unmoved(mesh, pos)
+            assert engine.defects == 0
+
+
+@pytest.mark.xfail(strict=True, reason="known gap: over other seeds, 0-7 new faces under 1 degree remain per mesh "
+                   "after six random strokes (most on the creased box, most at width > 0)")
+def test_random_strokes_over_many_seeds_leave_no_new_slivers():
+    left = {}
+    for width in (0.0, 0.002):
+        for seed in range(100, 108):
+            rng = np.random.default_rng(seed)
+            for name, mesh_fn in RANDOM_MESHES.items():
+                mesh, _, pos, faces = random_strokes(mesh_fn, rng, width)
+                if (n := new_slivers(mesh, pos, faces)) > 0:
+                    left[(name, width, seed)] = n
+    assert not left, f"new faces under 1 degree: {left}"
 
 
 # -- width > 0 -------------------------------------------------------------------------------------------------
