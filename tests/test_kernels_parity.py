@@ -241,6 +241,45 @@ def test_cap_kernels_match_their_references():
         assert kernels._thin_score(*tri, lim) == expect
 
 
+def reference_cap_far_params(u, v, planes, gap, sd, ts):
+    """ts, then the parameters (from u) where segment uv lies gap (times 1 + 1e-6) from a plane on either side,
+    at least sd from either end, repeats dropped."""
+    length = np.linalg.norm(v - u)
+    out = list(ts)
+    for n, d in zip(planes[:, :3], planes[:, 3]):
+        su, sv = n @ u - d, n @ v - d
+        if su == sv:
+            continue
+        for g in (gap * (1 + 1e-6), -gap * (1 + 1e-6)):
+            t = (g - su) / (sv - su)
+            if sd / length <= t <= 1 - sd / length and t not in out:
+                out.append(t)
+    return out
+
+
+def test_cap_far_params_match_their_reference():
+    from lacero_server.tear import kernels
+    rng = np.random.default_rng(17)
+    for _ in range(300):
+        u, v = rng.normal(size=(2, 3))
+        planes = rng.normal(size=(rng.integers(0, 4), 4))
+        planes[:, :3] /= np.linalg.norm(planes[:, :3], axis=1)[:, None]
+        if len(planes) and rng.uniform() < 0.3:
+            planes[0, 3] = planes[0, :3] @ u  # a plane through u
+        gap = rng.choice([1e-3, 0.1, 1.0])
+        sd = rng.choice([1e-3, 0.05, 0.3])
+        ts = np.empty(len(kernels._CAP_OFFSETS) + 2 * len(planes))
+        n0 = kernels._cap_params(u + rng.normal(scale=0.1, size=3), u, v, sd, ts)
+        n = kernels._cap_far_params(u, v, planes, gap, sd, ts, n0)
+        np.testing.assert_allclose(ts[:n], reference_cap_far_params(u, v, planes, gap, sd, ts[:n0]),
+                                   rtol=1e-12, atol=1e-12)
+        for t in ts[n0:n]:
+            assert kernels._append_new(ts, n, t) == n  # (the reference's "t not in out")
+            x = u + t * (v - u)
+            # gap from one plane (one nearer another is skipped by _fix_caps, as any other point near a plane)
+            assert np.abs(np.abs(planes[:, :3] @ x - planes[:, 3]) - gap * (1 + 1e-6)).min() <= 1e-9 * gap
+
+
 def test_a_cap_beside_a_thin_root_is_split_on_its_long_edge():
     """The bunny's last sliver (width 0.004, step 77), in the plane: a cut edge along the chain 469-3848-3844
     leaves the cap (3848, 469, 1599) of 0.92 degrees in a root of 1.97; the long edge 469-1599 is shared with a

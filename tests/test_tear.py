@@ -245,7 +245,9 @@ def test_random_strokes_over_many_seeds_keep_every_other_invariant(width):
 
 
 @pytest.mark.xfail(strict=True, reason="known gap: over other seeds, 0-7 new faces under 1 degree remain per mesh "
-                   "after six random strokes (most on the creased box, most at width > 0)")
+                   "after six random strokes; summed over seeds 100-107 at width 0: sphere 1, creased box 3, thin "
+                   "plate 3 (were 1, 7, 2); at width 0.002: 14, 17, 5 (unchanged): mostly a corner opposite a "
+                   "lip edge shorter than the snap cap, or a cap whose edges are all cut or lip edges")
 def test_random_strokes_over_many_seeds_leave_no_new_slivers():
     left = {}
     for width in (0.0, 0.002):

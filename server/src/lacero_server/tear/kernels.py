@@ -1197,16 +1197,28 @@ def _fix_slivers(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, l
 # barycentric coordinates in either face, and there is no T-junction; the edge must not be cut and both faces
 # must be in the local mesh), and the edges opposite the new vertex are flipped where that widens the smallest
 # angle, as _improve_angles does: the new vertex gives the thin corner's face a better diagonal. A split keeps
-# the face's angles at the ends of the edge, so a thin one there must have an edge that may flip. The point is
-# tried at the foot of the widest corner and at 1, 4 and 16 times that corner's height (at least the snap
-# distance) on either side of it; the best is kept if it leaves fewer faces under 1 degree, or as many and fewer
-# under the refit threshold (3 degrees at width 0, see above), and none is kept otherwise. At width 0 a point
-# within twice the plane snap of one of the step's planes is not tried: the next step, going on along about the
-# same plane, would take it as lying on its plane and run the cut through it, off the line by up to the snap.
+# the face's angles at the ends of the edge, so one under 1 degree there must have an edge that may flip (one
+# of 1-3 degrees may stay). The point is tried at the foot of the widest corner and at 1, 4 and 16 times that
+# corner's height (at least the snap distance) on either side of it; the best is kept if it leaves fewer faces
+# under 1 degree, or as many and fewer under the refit threshold (3 degrees at width 0, see above), and none is
+# kept otherwise. At width 0 a point within twice the plane snap of one of the step's planes is not tried: the
+# next step, going on along about the same plane, would take it as lying on its plane and run the cut through
+# it, off the line by up to the snap. A cap along the cut has all those points that near, so the points of its
+# edge at just that distance are tried too. Faces under 1 degree get the few tries first.
 
 _MAX_CAPS = 4  # most faces one step tries to mend so
 _THIN_WEIGHT = 1 << 20  # a face under 1 degree outweighs any number of faces under sin_fix
 _CAP_OFFSETS = np.array([0.0, -1.0, 1.0, -4.0, 4.0, -16.0, 16.0])
+
+
+@njit(cache=True, nogil=True)
+def _append_new(out, n, t):
+    """Append t to ``out[:n]`` unless it is there already; returns the new count."""
+    for m in range(n):
+        if out[m] == t:
+            return n
+    out[n] = t
+    return n + 1
 
 
 @njit(cache=True, nogil=True)
@@ -1237,14 +1249,32 @@ def _cap_params(pa, pu, pv, sd, out):
         elif d > elen - sd:
             d = elen - sd
         t = d / elen
-        dup = False
-        for m in range(n):
-            if out[m] == t:
-                dup = True
-                break
-        if not dup:
-            out[n] = t
-            n += 1
+        n = _append_new(out, n, t)
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _cap_far_params(pu, pv, planes, gap, sd, out, n):
+    """Append to ``out[:n]`` the parameters (from u) where segment uv is ``gap`` (times 1 + 1e-6) from one of
+    the planes on either side, kept if at least sd from either end and new: the points nearest the cap's foot
+    that the plane gap of _fix_caps allows, when the cap lies along a cut and every point of _cap_params is
+    nearer. Returns the new count."""
+    elen = _dist(pu, pv)
+    if elen <= 0.0:
+        return n
+    lo = sd / elen
+    hi = 1.0 - lo
+    g = gap * (1.0 + 1e-6)
+    for pl in range(planes.shape[0]):
+        su = planes[pl, 0] * pu[0] + planes[pl, 1] * pu[1] + planes[pl, 2] * pu[2] - planes[pl, 3]
+        sv = planes[pl, 0] * pv[0] + planes[pl, 1] * pv[1] + planes[pl, 2] * pv[2] - planes[pl, 3]
+        if su == sv:
+            continue
+        for side in range(2):
+            t = ((g if side == 0 else -g) - su) / (sv - su)
+            if t < lo or t > hi:
+                continue
+            n = _append_new(out, n, t)
     return n
 
 
@@ -1331,21 +1361,17 @@ def _try_cap(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_chang
 
 
 @njit(cache=True, nogil=True)
-def _fix_caps(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut,
-              snap_base, snap_rel, snap_cap, sin_fix, planes, plane_gap):
-    """Split the long edge of changed faces whose smallest angle has a sine under ``sin_fix`` (see above) where
-    that leaves fewer faces under 1 degree, or else under ``sin_fix``. Costs one pass over the faces when there
-    is no such face. A point closer than ``plane_gap`` to one of the step's (unbounded) planes is not tried: the
-    next step, which goes on about along them, would snap its cut to it. Returns 0, or a negative status on a
-    full buffer."""
-    ts = np.empty(_CAP_OFFSETS.shape[0])
-    tries = 0
+def _fix_caps_under(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut,
+                    snap_base, snap_rel, snap_cap, sin_fix, planes, plane_gap, ts, lim_lo, lim, tries):
+    """One pass of _fix_caps over the changed faces whose smallest angle has a sine in [``lim_lo``, ``lim``),
+    with ``tries`` of _MAX_CAPS used. Returns how many are used then, or a negative status on a full buffer."""
     f = 0
     while f < cnt[1] and tries < _MAX_CAPS:
         if not lf_alive[f] or not lf_changed[f]:
             f += 1
             continue
-        if _sin_min_angle(lv_pos[lf_v[f, 0]], lv_pos[lf_v[f, 1]], lv_pos[lf_v[f, 2]]) >= sin_fix:
+        qf = _sin_min_angle(lv_pos[lf_v[f, 0]], lv_pos[lf_v[f, 1]], lv_pos[lf_v[f, 2]])
+        if qf >= lim or qf < lim_lo:
             f += 1
             continue
         # the widest corner a (smallest cosine) and its opposite edge u -> v
@@ -1376,21 +1402,25 @@ def _fix_caps(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_chan
         g, _ = _edge_partner(lf_v, lf_alive, n1, u, v)
         if g < 0:
             continue
-        # the split keeps the face's angles at u and v: a thin one must have a flip that can widen it
+        # the split keeps the face's angles at u and v: one under 1 degree must have a flip that can widen it
+        # (one between 1 degree and sin_fix may stay: the split still mends the face's sliver at the other end)
         elen = _dist(lv_pos[u], lv_pos[v])
         la = _dist(lv_pos[a], lv_pos[u])
         lb = _dist(lv_pos[a], lv_pos[v])
         nrm = _normal(lv_pos[a], lv_pos[u], lv_pos[v])
         twice = np.sqrt(_dot(nrm, nrm))
-        if twice < sin_fix * elen * la and not _flippable(lf_v, lf_alive, lf_root, lf_changed, n1, cut, ncut, ff,
+        if twice < _SIN_1DEG * elen * la and not _flippable(lf_v, lf_alive, lf_root, lf_changed, n1, cut, ncut, ff,
                                                           a, u):
             continue  # the angle at u: twice the area over its two sides
-        if twice < sin_fix * elen * lb and not _flippable(lf_v, lf_alive, lf_root, lf_changed, n1, cut, ncut, ff,
+        if twice < _SIN_1DEG * elen * lb and not _flippable(lf_v, lf_alive, lf_root, lf_changed, n1, cut, ncut, ff,
                                                           v, a):
             continue
-        nt = _cap_params(lv_pos[a], lv_pos[u], lv_pos[v], _snap_dist(elen, snap_base, snap_rel, snap_cap), ts)
+        sd = _snap_dist(elen, snap_base, snap_rel, snap_cap)
+        nt = _cap_params(lv_pos[a], lv_pos[u], lv_pos[v], sd, ts)
         if nt == 0:
             continue
+        if plane_gap > 0.0:
+            nt = _cap_far_params(lv_pos[u], lv_pos[v], planes, plane_gap, sd, ts, nt)
         tries += 1
         n0 = cnt[0]
         sv_v = lf_v[:n1].copy()
@@ -1432,7 +1462,26 @@ def _fix_caps(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_chan
         if best_k >= 0 and not kept:
             _try_cap(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut, u, v,
                      ts[best_k], sin_fix)
-    return 0
+    return tries
+
+
+@njit(cache=True, nogil=True)
+def _fix_caps(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut,
+              snap_base, snap_rel, snap_cap, sin_fix, planes, plane_gap):
+    """Split the long edge of changed faces whose smallest angle has a sine under ``sin_fix`` (see above) where
+    that leaves fewer faces under 1 degree, or else under ``sin_fix``. Costs one pass over the faces when there
+    is no such face. A point closer than ``plane_gap`` to one of the step's (unbounded) planes is not tried: the
+    next step, which goes on about along them, would snap its cut to it. Returns 0, or a negative status on a
+    full buffer."""
+    ts = np.empty(_CAP_OFFSETS.shape[0] + 2 * planes.shape[0])
+    # faces under 1 degree first, then those under sin_fix: the tries are few
+    r = _fix_caps_under(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut,
+                        snap_base, snap_rel, snap_cap, sin_fix, planes, plane_gap, ts, 0.0, _SIN_1DEG, 0)
+    if r < 0 or sin_fix <= _SIN_1DEG:
+        return min(r, 0)
+    r = _fix_caps_under(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut,
+                        snap_base, snap_rel, snap_cap, sin_fix, planes, plane_gap, ts, _SIN_1DEG, sin_fix, r)
+    return min(r, 0)
 
 
 # ----------------------------------------------------------------------------------------------------------
