@@ -194,8 +194,9 @@ def test_grazing_blade_keeps_the_mesh_valid():
 RANDOM_MESHES = {"sphere": lambda: icosphere(3, 0.05), "creased": creased, "thin plate": thin_sheet}
 
 
-def random_strokes(mesh_fn, rng, width=0.0, strokes=6):
-    """Six straight strokes in 2 mm steps between random points, each with a random blade direction."""
+def random_strokes(mesh_fn, rng, width=0.0, strokes=6, results=None):
+    """Six straight strokes in 2 mm steps between random points, each with a random blade direction; each step's
+    StepResult goes into ``results`` when a list is given."""
     pos, faces = mesh_fn()
     lo, hi = pos.min(0), pos.max(0)
     mesh = TissueMesh(pos, faces)
@@ -208,7 +209,9 @@ def random_strokes(mesh_fn, rng, width=0.0, strokes=6):
         length = float((hi - lo).max())
         for pnt in line(a, b, 0.002):
             tip = np.asarray(pnt) - 0.5 * length * axis
-            engine.step(BladeSample(tip, tip + length * axis, True))
+            r = engine.step(BladeSample(tip, tip + length * axis, True))
+            if results is not None:
+                results.append(r)
         engine.end_stroke()
     return mesh, engine, pos, faces
 
@@ -258,6 +261,45 @@ def test_random_strokes_over_many_seeds_leave_no_new_slivers():
                 if (n := new_slivers(mesh, pos, faces)) > 0:
                     left[(name, width, seed)] = n
     assert not left, f"new faces under 1 degree: {left}"
+
+
+def centroids_inside_gaps(mesh, results, width, margin) -> int:
+    """Live faces whose centroid lies deeper than ``margin`` inside a step's gap: within width/2 - margin of its
+    swept plane and more than margin inside its swept quad (the gap as the issue defines it)."""
+    p, f = live(mesh)
+    cen = p[f].mean(axis=1)
+    bad = set()
+    for r in results:
+        if r.quad is None:
+            continue
+        n, d, q = r.plane[:3], r.plane[3], r.quad
+        dist = cen @ n - d
+        cand = np.flatnonzero(np.abs(dist) < width / 2 - margin)
+        pts = cen[cand] - dist[cand, None] * n
+        turn = np.dot(np.cross(q[1] - q[0], q[2] - q[0]) + np.cross(q[2] - q[0], q[3] - q[0]), n)
+        inside = np.ones(len(cand), bool)
+        for i in range(4):
+            e = q[(i + 1) % 4] - q[i]
+            if np.linalg.norm(e) > 0:
+                inward = np.sign(turn) * np.cross(n, e) / np.linalg.norm(e)
+                inside &= (pts - q[i]) @ inward > margin
+        bad.update(cand[inside].tolist())
+    return len(bad)
+
+
+@pytest.mark.xfail(strict=True, reason="known gap: over seeds 100-107 at width 2 mm, 4 faces (sphere seeds 102 and "
+                   "105, creased box seed 104) keep their centroid more than two snap caps inside a step's gap; the "
+                   "sphere's two are free-floating fragments")
+def test_random_destructive_strokes_leave_no_face_inside_a_gap():
+    w, found = 0.002, {}
+    for seed in range(100, 108):
+        rng = np.random.default_rng(seed)
+        for name, mesh_fn in RANDOM_MESHES.items():
+            results = []
+            mesh, engine, _, _ = random_strokes(mesh_fn, rng, w, results=results)
+            if n := centroids_inside_gaps(mesh, results, w, 2 * engine.tol.snap_cap):
+                found[(name, seed)] = n
+    assert not found, f"faces inside a gap: {found}"
 
 
 # -- width > 0 -------------------------------------------------------------------------------------------------
