@@ -168,7 +168,12 @@ class Message:
             raise TypeError(f"{cls.__name__} has no field {', '.join(sorted(values.keys() - defaults.keys()))}")
         body = {"v": VERSION, "kind": cls.KIND}
         for name, enc in _codecs(cls)[1]:
-            value = values[name] if name in values else defaults[name]()
+            if name in values:
+                value = values[name]
+            elif defaults[name] is not None:
+                value = defaults[name]()
+            else:
+                raise TypeError(f"{cls.__name__}: the field {name!r} is required")
             body[name] = value if enc is None else enc(value)
         return msgpack.packb(body, use_bin_type=True)
 
@@ -178,13 +183,10 @@ _DEFAULTS: dict[type, dict] = {}
 
 
 def _defaults(cls) -> dict:
-    """Per message class: field name -> a function giving its default (raising TypeError for a required one)."""
+    """Per message class, built once: field name -> a function giving its default, or None for a required field
+    (one a message may not omit)."""
     d = _DEFAULTS.get(cls)
     if d is None:
-        def required(name):
-            def missing():
-                raise TypeError(f"{cls.__name__}: the field {name!r} is required")
-            return missing
         d = {}
         for f in fields(cls):
             if f.default_factory is not MISSING:
@@ -192,7 +194,7 @@ def _defaults(cls) -> dict:
             elif f.default is not MISSING:
                 d[f.name] = (lambda v: lambda: v)(f.default)
             else:
-                d[f.name] = required(f.name)
+                d[f.name] = None
         _DEFAULTS[cls] = d
     return d
 
@@ -479,18 +481,6 @@ class Error(Message):
     ref: str = ""
 
 
-_OPTIONAL: dict[type, frozenset] = {}
-
-
-def _optional_fields(cls) -> frozenset:
-    """Fields a message may omit (they have defaults); computed once per class."""
-    opt = _OPTIONAL.get(cls)
-    if opt is None:
-        opt = frozenset(f.name for f in fields(cls) if f.default is not MISSING or f.default_factory is not MISSING)
-        _OPTIONAL[cls] = opt
-    return opt
-
-
 def decode(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES, expect: type[Message] | None = None) -> Message:
     """Decode and validate one message. Raises ProtocolError naming what is wrong."""
     if len(data) > max_bytes:
@@ -514,11 +504,11 @@ def decode(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES, expect: type[Message
     # field): the fields are checked above and the messages have no __post_init__
     msg = object.__new__(cls)
     values = msg.__dict__
-    defaults, optional = _defaults(cls), _optional_fields(cls)
+    defaults = _defaults(cls)
     for name, check in _codecs(cls)[0]:
         if name in body:
             values[name] = check(kind, name, body[name])
-        elif name in optional:
+        elif defaults[name] is not None:
             values[name] = defaults[name]()
         else:
             raise ProtocolError(f"{kind}.{name} is missing")
