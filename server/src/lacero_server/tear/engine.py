@@ -293,17 +293,22 @@ class TearEngine:
 
 
 @njit(cache=True, nogil=True)
+def _slot(v, base):
+    """The vertex slot of a step's output vertex ``v``: >= 0 is a slot already, -k-1 is the k-th new vertex,
+    which goes to slot ``base + 1 + k``."""
+    return v if v >= 0 else base - v
+
+
+@njit(cache=True, nogil=True)
 def slot_kernel(local, base, out):
-    """Vertex slots of a step's output: ``local`` >= 0 is a slot already, -k-1 is the k-th new vertex, which
-    goes to slot ``base + 1 + k``."""
+    """Vertex slots (see :func:`_slot`) of a step's output vertices ``local``."""
     for i in range(local.shape[0]):
-        v = local[i]
-        out[i] = v if v >= 0 else base - v
+        out[i] = _slot(local[i], base)
 
 
 @njit(cache=True, nogil=True)
 def number_kernel(out_fvert, out_froot, out_removed, base, face_vert):
-    """The plan's faces in the record's terms, in one pass: corners as vertex slots (see :func:`slot_kernel`),
+    """The plan's faces in the record's terms, in one pass: corners as vertex slots (see :func:`_slot`),
     roots and removed faces as int32, and the corners the roots and the removed faces have now (before the
     record is applied)."""
     nout = out_fvert.shape[0]
@@ -317,8 +322,7 @@ def number_kernel(out_fvert, out_froot, out_removed, base, face_vert):
         r = out_froot[i]
         froot[i] = r
         for k in range(3):
-            v = out_fvert[i, k]
-            fv[i, k] = v if v >= 0 else base - v
+            fv[i, k] = _slot(out_fvert[i, k], base)
             root_corners[i, k] = face_vert[r, k]
     for i in range(nrem):
         f = out_removed[i]

@@ -667,15 +667,25 @@ def _normal(pa, pb, pc):
 
 
 @njit(cache=True, nogil=True)
+def _edge_corner(lf_v, h, u, v):
+    """The corner of face h where its directed edge v -> u starts (the other side of an edge u -> v); -1 if h
+    has no such edge."""
+    for j in range(3):
+        if lf_v[h, j] == v and lf_v[h, (j + 1) % 3] == u:
+            return j
+    return -1
+
+
+@njit(cache=True, nogil=True)
 def _partner(lf_v, lf_alive, head, nxt, root, u, v):
     """The alive face on ``root``'s chain (head/nxt) with directed edge v -> u, the other side of a face's edge
     u -> v, and the corner that edge starts at; (-1, -1) if there is none."""
     h = head[root]
     while h >= 0:
         if lf_alive[h]:
-            for j in range(3):
-                if lf_v[h, j] == v and lf_v[h, (j + 1) % 3] == u:
-                    return h, j
+            j = _edge_corner(lf_v, h, u, v)
+            if j >= 0:
+                return h, j
         h = nxt[h]
     return -1, -1
 
@@ -1295,9 +1305,9 @@ def _edge_partner(lf_v, lf_alive, nlf, u, v):
     """The alive local face with directed edge v -> u and the corner that edge starts at; (-1, -1) if none."""
     for h in range(nlf):
         if lf_alive[h]:
-            for j in range(3):
-                if lf_v[h, j] == v and lf_v[h, (j + 1) % 3] == u:
-                    return h, j
+            j = _edge_corner(lf_v, h, u, v)
+            if j >= 0:
+                return h, j
     return -1, -1
 
 
