@@ -110,6 +110,11 @@ def min_angles_deg(pos, faces):
     return np.min(out, axis=0)
 
 
+def sliver_count(pos, faces) -> int:
+    """Faces with an angle under 1 degree (the tear's quality contract counts these)."""
+    return int((min_angles_deg(np.asarray(pos, float), np.asarray(faces)) < 1.0).sum())
+
+
 def boundary_edge_count(faces):
     _, count = edge_counts(faces)
     return int((count == 1).sum())
@@ -137,8 +142,7 @@ def assert_valid(mesh: TissueMesh, pos_in, faces_in, extent=None, new_slivers=0)
     t = pos[faces]
     area = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
     assert area.min() > 1e-12 * ext * ext, "a face has zero area"
-    slivers_in = int((min_angles_deg(np.asarray(pos_in, float), np.asarray(faces_in)) < 1.0).sum())
-    slivers_out = int((min_angles_deg(pos, faces) < 1.0).sum())
+    slivers_in, slivers_out = sliver_count(pos_in, faces_in), sliver_count(pos, faces)
     assert slivers_out <= slivers_in + new_slivers, \
         f"{slivers_out} faces with an angle under 1 degree (input had {slivers_in})"
     return pos, faces

@@ -12,7 +12,7 @@ from lacero_server.mesh.default_tissue import slab
 from lacero_server.mesh.tissue import TissueMesh
 from lacero_server.tear.engine import BladeSample, TearEngine
 from meshcheck import (assert_original_vertices_unmoved, assert_valid, boundary_edge_count, creased,
-                       edge_counts, icosphere, line, live, min_angles_deg, shared_model, sheet, tear, thin_sheet,
+                       edge_counts, icosphere, line, live, shared_model, sheet, sliver_count, tear, thin_sheet,
                        vertical_stroke)
 
 
@@ -231,8 +231,7 @@ def test_random_strokes_keep_every_invariant():
 
 
 def new_slivers(mesh, pos, faces) -> int:
-    p, f = live(mesh)
-    return int((min_angles_deg(p, f) < 1.0).sum()) - int((min_angles_deg(pos, faces) < 1.0).sum())
+    return sliver_count(*live(mesh)) - sliver_count(pos, faces)
 
 
 @pytest.mark.parametrize("width", [0.0, 0.002])
