@@ -534,7 +534,8 @@ def run_against_reference(t: Tissue, strokes, pull_up: int | None = None) -> dic
     return counts
 
 
-@pytest.mark.parametrize("width,pull", [(0.0, False), (0.0, True), (0.002, True)])
+# 4 mm: a gap wide enough that some particles lose every vertex to it, so that retiring them is checked too
+@pytest.mark.parametrize("width,pull", [(0.0, False), (0.0, True), (0.004, True)])
 def test_tear_update_matches_reference_on_slab(width, pull):
     t = Tissue(slab_mesh(), d=SLAB_D, width=width)
     counts = run_against_reference(t, random_slab_strokes(np.random.default_rng(5), 4), 2 if pull else None)

@@ -246,10 +246,11 @@ def test_random_strokes_over_many_seeds_keep_every_other_invariant(width):
             assert engine.defects == 0
 
 
-@pytest.mark.xfail(strict=True, reason="known gap: over other seeds, 0-7 new faces under 1 degree remain per mesh "
+@pytest.mark.xfail(strict=True, reason="known gap: over other seeds, 0-8 new faces under 1 degree remain per mesh "
                    "after six random strokes; summed over seeds 100-107 at width 0: sphere 1, creased box 3, thin "
-                   "plate 3 (were 1, 7, 2); at width 0.002: 14, 17, 5 (unchanged): mostly a corner opposite a "
-                   "lip edge shorter than the snap cap, or a cap whose edges are all cut or lip edges")
+                   "plate 3; at width 0.002: 8, 19, 4 (were 14, 17, 5): mostly a corner opposite a lip edge shorter "
+                   "than the snap cap (often at a box's corner), which a later end cap crossing the thin face "
+                   "multiplies, or a cap whose edges are all cut or lip edges")
 def test_random_strokes_over_many_seeds_leave_no_new_slivers():
     left = {}
     for width in (0.0, 0.002):
@@ -286,17 +287,16 @@ def centroids_inside_gaps(mesh, results, width, margin) -> int:
     return len(bad)
 
 
-@pytest.mark.xfail(strict=True, reason="known gap: over seeds 100-107 at width 2 mm, 4 faces (sphere seeds 102 and "
-                   "105, creased box seed 104) keep their centroid more than two snap caps inside a step's gap; the "
-                   "sphere's two are free-floating fragments")
 def test_random_destructive_strokes_leave_no_face_inside_a_gap():
+    # A snap moves a point by at most a snap cap, so a face's centroid may sit inside the gap by a third of that;
+    # one snap cap deep is inside for sure.
     w, found = 0.002, {}
     for seed in range(100, 108):
         rng = np.random.default_rng(seed)
         for name, mesh_fn in RANDOM_MESHES.items():
             results = []
             mesh, engine, _, _ = random_strokes(mesh_fn, rng, w, results=results)
-            if n := centroids_inside_gaps(mesh, results, w, 2 * engine.tol.snap_cap):
+            if n := centroids_inside_gaps(mesh, results, w, engine.tol.snap_cap):
                 found[(name, seed)] = n
     assert not found, f"faces inside a gap: {found}"
 
@@ -342,6 +342,32 @@ def test_destructive_curved_tear_is_mitred_without_jags():
     # chord error of a polyline approximating the offset curve at the mitre is tiny at 2 mm steps
     assert err.max() <= 1.5e-4, f"edge deviates {err.max():.2e} m from the w/2 offset"
     assert trimesh.Trimesh(p, f, process=False).euler_number == 1
+
+
+def test_destructive_tear_with_the_tip_inside_the_tissue_clips_the_notch_along_the_tip_path():
+    # A blade whose tip runs 6 mm deep inside the 15 mm slab, out through the side wall at x = 0.06: the wall
+    # gets a notch down to the tip's path, clipped there as straight as along the gap's sides.
+    pos, faces = slab()
+    w, y0, z_tip = 0.002, 0.0003, -0.006
+    mesh, engine, _ = tear(pos, faces, vertical_stroke(line((0.04, y0), (0.07, y0), 0.002), z_tip, 0.02), width=w)
+    p, f = assert_valid(mesh, pos, faces)
+    tol = engine.tol.snap_cap
+    cen = p[f].mean(axis=1)
+    t = p[f]
+    area = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
+    strip = np.abs(cen[:, 1] - y0) < w / 2
+    top = np.abs(cen[:, 2]) < 1e-12
+    wall = np.abs(cen[:, 0] - 0.06) < 1e-12
+    assert not (top & strip & (cen[:, 0] > 0.04)).any(), "a face inside the gap survived on the top"
+    assert not (wall & strip & (cen[:, 2] > z_tip)).any(), "a face inside the notch survived on the wall"
+    # the wall lost exactly the notch: w wide, down to the tip's path
+    assert area[wall].sum() == pytest.approx(0.08 * 0.015 - w * -z_tip, rel=1e-9)
+    b = lips(mesh, faces)
+    on_wall = np.abs(p[b, 0] - 0.06) < 1e-12
+    on_side = np.abs(np.abs(p[b, 1] - y0) - w / 2) <= tol
+    on_tip_path = np.abs(p[b, 2] - z_tip) <= tol
+    assert on_wall.any() and (on_side | on_tip_path)[on_wall].all(), "the notch's edge is jagged"
+    assert trimesh.Trimesh(p, f, process=False).euler_number == 1  # one opening, from the top over the edge
 
 
 # -- attributes ------------------------------------------------------------------------------------------------

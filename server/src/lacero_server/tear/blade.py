@@ -21,6 +21,8 @@ import numpy as np
 from numba import njit
 
 MAX_CONSTRAINTS = 6
+#: two slab sides, end cap, start cap or the mitre wedge's two sides, and the tip and end sides of each box
+MAX_PIECES = 9
 
 
 def quat_rotate(q, v) -> tuple[float, float, float]:
@@ -220,9 +222,9 @@ def pieces_kernel(tip0, end0, tip1, end1, width, has_prev, prev_plane, prev_tip_
     for k in range(3):
         lo[k] = corners[:, k].min() - hw - margin
         hi[k] = corners[:, k].max() + hw + margin
+    pn = prev_plane[:3]
+    mit = np.empty(4)
     if mitre:
-        pn = prev_plane[:3]
-        mit = np.empty(4)
         _set_halfspace(mit, c_m, tip0)
         wedge = (prev_tip_con, prev_end_con, -prev_cap_con, mit)
         _set_plane(planes[3], pn, prev_plane[3] + hw)
@@ -247,6 +249,16 @@ def pieces_kernel(tip0, end0, tip1, end1, width, has_prev, prev_plane, prev_tip_
             cons[3, i] = caps[i]
         ncons[3] = 4
         npieces = 4
+    # The box's sides along the tip's and the end's paths: where the blade's tip (or end) runs inside the
+    # tissue's surface, faces across them are clipped there too, not kept or dropped whole by their centroid.
+    npieces = _side_pieces(planes, cons, ncons, npieces, tip_con, end_con, slab_hi, slab_lo, cap_con, start_con)
+    if mitre:
+        wedge_hi = np.empty(4)
+        wedge_lo = np.empty(4)
+        _set_halfspace(wedge_hi, pn, pn * (prev_plane[3] + hw))
+        _set_halfspace(wedge_lo, -pn, pn * (prev_plane[3] - hw))
+        npieces = _side_pieces(planes, cons, ncons, npieces, prev_tip_con, prev_end_con, wedge_hi, wedge_lo,
+                               -prev_cap_con, mit)
     _set_plane(next_plane, n, d)
     next_tip_con[:] = tip_con
     next_end_con[:] = end_con
@@ -254,6 +266,21 @@ def pieces_kernel(tip0, end0, tip1, end1, width, has_prev, prev_plane, prev_tip_
     next_corners[0] = tip1p
     next_corners[1] = end1p
     return npieces, nboxes
+
+
+@njit(cache=True, nogil=True)
+def _side_pieces(planes, cons, ncons, k, tip_con, end_con, hi, lo, cap, start):
+    """Add the pieces on a box's tip and end sides (the planes of ``tip_con`` and ``end_con``), each bounded by
+    the box's slab (``hi``, ``lo``) and its two ends (``cap``, ``start``). Returns the new piece count."""
+    for side in (tip_con, end_con):
+        _set_plane(planes[k], side[:3], side[3])
+        cons[k, 0] = hi
+        cons[k, 1] = lo
+        cons[k, 2] = cap
+        cons[k, 3] = start
+        ncons[k] = 4
+        k += 1
+    return k
 
 
 @dataclass(frozen=True)
@@ -289,9 +316,9 @@ class PieceBuffers:
     """Preallocated outputs of :func:`pieces_kernel`, reused from step to step."""
 
     def __init__(self):
-        self.planes = np.zeros((5, 4))
-        self.cons = np.zeros((5, MAX_CONSTRAINTS, 4))
-        self.ncons = np.zeros(5, np.int64)
+        self.planes = np.zeros((MAX_PIECES, 4))
+        self.cons = np.zeros((MAX_PIECES, MAX_CONSTRAINTS, 4))
+        self.ncons = np.zeros(MAX_PIECES, np.int64)
         self.boxes = np.zeros((2, 5))
         self.box_cons = np.zeros((2, MAX_CONSTRAINTS, 4))
         self.nbox_cons = np.zeros(2, np.int64)

@@ -3,7 +3,8 @@
 A tear step is a list of *cut pieces*. A piece is a plane ``n . x = d`` (``n`` unit length) bounded by a
 convex region given as half-spaces ``c . x <= e`` (``c`` unit length). A width-0 tear has one piece: the
 plane swept by the blade between two samples, bounded by the swept quad. A destructive tear of width ``w``
-has the two faces of the gap's slab and its end caps as pieces, plus the boxes whose inside is removed.
+has the faces of the gap's box as pieces (the slab's two sides, its end caps, and its sides along the blade
+tip's and end's paths), plus the boxes whose inside is removed.
 
 The step works on a *local mesh*: a copy of the candidate faces (those whose bounding box meets the step's
 region). Pieces are applied one after the other, each with the same elementary, always-valid operations:
@@ -396,9 +397,8 @@ def _walk_chord(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_ch
 @njit(cache=True, nogil=True)
 def _apply_piece(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
                  plane, cons, ncons, snap_base, snap_rel, snap_cap, snap_plane,
-                 cut, piece, ncut_box, s, keep_short):
-    """Cut the local mesh along one piece (``keep_short``: a width-0 tear, see step 3 below). Returns the
-    number of defects, or a negative status."""
+                 cut, piece, ncut_box, s):
+    """Cut the local mesh along one piece. Returns the number of defects, or a negative status."""
     nlv = cnt[0]
     nlf = cnt[1]
     # 1. Signed distances, snapped to the plane.
@@ -493,11 +493,11 @@ def _apply_piece(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_c
             continue
         # A short chord where the region ends (the blade's first or last position) is dropped: that ends the
         # tear within the cap, at a vertex the next step starts from. A short chord across a thin face between
-        # two edge crossings (a Steiner fan's face, say) is kept by a width-0 tear: its crossings are made for
-        # the neighbouring faces' chords anyway, and without it the cut would have a gap there, a bridge
-        # between the lips. A destructive tear drops it too: the face then goes with the gap or stays by its
-        # centroid, a notch narrower than the chord is short, and no edge shorter than the cap is made.
-        if (u1 - u0) * seg < snap_cap and (not keep_short or j0 >= 0 or j1 >= 0):
+        # two edge crossings (a Steiner fan's face, say) is kept: its crossings are made for the neighbouring
+        # faces' chords anyway. Without it, a width-0 cut would have a gap there, a bridge between the lips;
+        # a destructive one would leave the long thin face whole, kept by its centroid, reaching back into the
+        # gap along its whole length (and, step after step, a fragment floating inside it).
+        if (u1 - u0) * seg < snap_cap and (j0 >= 0 or j1 >= 0):
             continue
         c = nch
         nch += 1
@@ -1699,21 +1699,22 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
     """
     for k in range(N_COUNTS):
         counts[k] = 0
-    # Keep only the candidates a piece's plane passes through (or near: snapping reaches 2 snap caps) and,
-    # for a destructive tear, those inside a box's slab. Everything the step can change is among them: the
-    # faces around any vertex on a cut have that vertex near the plane.
+    # Keep only the candidates a piece's plane passes through (or near: snapping reaches 2 snap caps) or, for
+    # a destructive tear, those inside a box's slab (every piece of which lies in a box's slab). Everything the
+    # step can change is among them: the faces around any vertex on a cut have that vertex near the plane.
     near = 2.0 * snap_cap + snap_plane
     keep = np.empty(cand.shape[0], np.int64)
     nk = 0
     for ci in range(cand.shape[0]):
         f = cand[ci]
         hit = False
-        for p in range(planes.shape[0]):
-            lo, hi = _face_plane_range(vertex_pos, face_vert, f, planes[p])
-            if lo <= near and hi >= -near:
-                hit = True
-                break
-        if not hit:
+        if nboxes == 0:
+            for p in range(planes.shape[0]):
+                lo, hi = _face_plane_range(vertex_pos, face_vert, f, planes[p])
+                if lo <= near and hi >= -near:
+                    hit = True
+                    break
+        else:
             for b in range(nboxes):
                 lo, hi = _face_plane_range(vertex_pos, face_vert, f, boxes[b])
                 if lo <= boxes[b, 4] + near and hi >= -boxes[b, 4] - near:
@@ -1768,7 +1769,7 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
     for p in range(planes.shape[0]):
         r = _apply_piece(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
                          planes[p], cons[p], ncons[p], snap_base, snap_rel, snap_cap, snap_plane,
-                         cut, p, ncut_box, s, nboxes == 0)
+                         cut, p, ncut_box, s)
         if r < 0:
             counts[STATUS] = r
             return
