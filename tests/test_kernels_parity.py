@@ -321,7 +321,7 @@ def test_a_cap_beside_a_thin_root_is_split_on_its_long_edge():
     area = lambda t: 0.5 * np.cross(t[1] - t[0], t[2] - t[0])[2]
     area_in = sum(area(lv_pos[lf_v[f]]) for f in range(len(tris)))
     r = kernels._fix_caps(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, 2,
-                          0.05 * cap, 0.05, cap, kernels._SIN_1DEG, np.zeros((0, 4)), 0.0)
+                          0.05 * cap, 0.05, cap, kernels._SIN_1DEG, np.zeros((0, 4)), 0.0, 0.0)
     assert r == 0
     fa = np.flatnonzero(lf_alive[:cnt[1]])
     faces = lf_v[fa]
@@ -340,3 +340,77 @@ def test_a_cap_beside_a_thin_root_is_split_on_its_long_edge():
         r = roots[lf_root[f]]
         assert lf_bary[f].min() >= -1e-12
         np.testing.assert_allclose(lf_bary[f] @ r, lv_pos[lf_v[f]], atol=1e-15)
+
+
+def test_a_cap_at_a_cut_tip_beside_an_edge_is_split_nearer_the_plane_than_twice_its_snap():
+    """After random strokes on the creased box (seed 100, step 35), in the plane: a cut from A runs at about a
+    degree beside the root's long edge AB and ends inside the root at T, just beyond a snap cap from AB. The cap
+    (A, B, T) keeps its angle of 0.68 degrees at B unless AB is split within about 54 snap caps beyond T's foot,
+    and AB is under twice the plane snap from the cut's plane for 65 snap caps beyond it: a point between once and
+    twice the snap mends it."""
+    from lacero_server.tear import kernels
+    cap = 1e-3
+    xy = {"A": (0.0, 0.0), "B": (114.06, 0.0), "C": (107.87, 92.39), "T": (34.32, 0.95), "N": (57.0, -80.0)}
+    ids = list(xy)
+    loc = {g: i for i, g in enumerate(ids)}
+    # the cut's plane, upright, through T and 0.4 snap caps from A (2.2 from B)
+    tx, ty = xy["T"]
+    th = np.arctan2(ty, tx) - np.arcsin(0.4 / np.hypot(tx, ty))
+    planes = np.array([[np.sin(th), -np.cos(th), 0.0, -0.4 * cap]])
+
+    def run(plane_snap):
+        nv, nf = 16, 16
+        lv_pos = np.zeros((nv, 3))
+        for g, (x, y) in xy.items():
+            lv_pos[loc[g]] = (x * cap, y * cap, 0.0)
+        lv_glob = np.full(nv, -1, np.int64)
+        lv_glob[:len(ids)] = np.arange(len(ids))
+        roots = [np.array([lv_pos[loc[g]] for g in "ABC"]), np.array([lv_pos[loc[g]] for g in "BAN"])]
+        tris = [("ABT", 0), ("BCT", 0), ("CAT", 0), ("BAN", 1)]
+        lf_v = np.zeros((nf, 3), np.int64)
+        lf_alive = np.zeros(nf, np.bool_)
+        lf_root = np.zeros(nf, np.int64)
+        lf_tag = np.zeros(nf, np.int64)
+        lf_bary = np.zeros((nf, 3, 3))
+        lf_changed = np.zeros(nf, np.bool_)
+
+        def bary(p, r):
+            m = np.stack([r[1] - r[0], r[2] - r[0]], 1)[:2]
+            b12 = np.linalg.solve(m, (p - r[0])[:2])
+            return np.array([1 - b12.sum(), b12[0], b12[1]])
+
+        for f, (tri, r) in enumerate(tris):
+            lf_v[f] = [loc[g] for g in tri]
+            lf_alive[f] = True
+            lf_root[f] = lf_tag[f] = r
+            lf_changed[f] = r == 0
+            lf_bary[f] = [bary(lv_pos[loc[g]], roots[r]) for g in tri]
+        cnt = np.array([len(ids), len(tris)], np.int64)
+        cut = np.array([[loc["A"], loc["T"], 0]], np.int64)
+        assert reference_min_angle_sine(*lv_pos[lf_v[0]]) < kernels._SIN_1DEG
+        r = kernels._fix_caps(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, 1,
+                              0.222 * cap, 0.03, cap, kernels._SIN_FIX, planes, 2.0 * cap, plane_snap)
+        assert r == 0
+        fa = np.flatnonzero(lf_alive[:cnt[1]])
+        return lv_pos, lf_v, lf_bary, lf_root, fa, cnt, roots
+
+    # beyond twice the plane snap only: no point of AB helps
+    lv_pos, lf_v, _, _, fa, cnt, _ = run(2.0 * cap)
+    assert min(reference_min_angle_sine(*lv_pos[f]) for f in lf_v[fa]) < kernels._SIN_1DEG
+    lv_pos, lf_v, lf_bary, lf_root, fa, cnt, roots = run(cap)
+    faces = lf_v[fa]
+    assert min(reference_min_angle_sine(*lv_pos[f]) for f in faces) > kernels._SIN_1DEG
+    assert cnt[0] == len(ids) + 1  # one point, on AB, between once and twice the plane snap from the plane
+    p = lv_pos[len(ids)]
+    assert abs(p[1]) < 1e-15 and 0 < p[0] < xy["B"][0] * cap
+    assert cap <= abs(planes[0, :3] @ p - planes[0, 3]) < 2.0 * cap
+    _, count = edge_counts(faces)
+    assert count.max() <= 2
+    directed = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    assert len(np.unique(directed, axis=0)) == len(directed)
+    area = lambda t: 0.5 * np.cross(t[1] - t[0], t[2] - t[0])[2]
+    assert sum(area(lv_pos[f]) for f in faces) == pytest.approx(area(roots[0]) + area(roots[1]), rel=1e-12)
+    for f in fa:
+        assert area(lv_pos[lf_v[f]]) > 0
+        assert lf_bary[f].min() >= -1e-12
+        np.testing.assert_allclose(lf_bary[f] @ roots[lf_root[f]], lv_pos[lf_v[f]], atol=1e-15)

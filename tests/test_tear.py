@@ -247,10 +247,11 @@ def test_random_strokes_over_many_seeds_keep_every_other_invariant(width):
 
 
 @pytest.mark.xfail(strict=True, reason="known gap: over other seeds, 0-8 new faces under 1 degree remain per mesh "
-                   "after six random strokes; summed over seeds 100-107 at width 0: sphere 1, creased box 3, thin "
-                   "plate 3; at width 0.002: 8, 19, 4 (were 14, 17, 5): mostly a corner opposite a lip edge shorter "
-                   "than the snap cap (often at a box's corner), which a later end cap crossing the thin face "
-                   "multiplies, or a cap whose edges are all cut or lip edges")
+                   "after six random strokes; summed over seeds 100-107 at width 0: sphere 1, creased box 1, thin "
+                   "plate 2 (were 1, 3, 3): cuts through roots of 1-3.5 degrees that earlier steps made; at width "
+                   "0.002: 8, 19, 4 (were 14, 17, 5): mostly a corner opposite a lip edge shorter than the snap cap "
+                   "(often at a box's corner), which a later end cap crossing the thin face multiplies, or a cap "
+                   "whose edges are all cut or lip edges")
 def test_random_strokes_over_many_seeds_leave_no_new_slivers():
     left = {}
     for width in (0.0, 0.002):

@@ -1214,7 +1214,12 @@ def _fix_slivers(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, l
 # kept otherwise. At width 0 a point within twice the plane snap of one of the step's planes is not tried: the
 # next step, going on along about the same plane, would take it as lying on its plane and run the cut through
 # it, off the line by up to the snap. A cap along the cut has all those points that near, so the points of its
-# edge at just that distance are tried too. Faces under 1 degree get the few tries first.
+# edge at just that distance are tried too. Where none of those helps, the points between once and twice the
+# plane snap are tried (and those of the edge at just once the snap): a step along the same plane does not snap
+# them, and only a stroke that turns could. A cut that runs at a degree or two beside a long edge and ends
+# inside the face, under a snap cap from the edge, needs one of them: the cap's smallest angle opposite its
+# tip stays under 1 degree unless the edge is split within a few tens of snap caps of the tip, where the edge is
+# still nearer the plane than twice the snap. Faces under 1 degree get the few tries first.
 
 _MAX_CAPS = 4  # most faces one step tries to mend so
 _THIN_WEIGHT = 1 << 20  # a face under 1 degree outweighs any number of faces under sin_fix
@@ -1372,7 +1377,8 @@ def _try_cap(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_chang
 
 @njit(cache=True, nogil=True)
 def _fix_caps_under(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut,
-                    snap_base, snap_rel, snap_cap, sin_fix, planes, plane_gap, ts, lim_lo, lim, tries):
+                    snap_base, snap_rel, snap_cap, sin_fix, planes, plane_gap, plane_snap, ts, lim_lo, lim,
+                    tries):
     """One pass of _fix_caps over the changed faces whose smallest angle has a sine in [``lim_lo``, ``lim``),
     with ``tries`` of _MAX_CAPS used. Returns how many are used then, or a negative status on a full buffer."""
     f = 0
@@ -1431,6 +1437,8 @@ def _fix_caps_under(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, l
             continue
         if plane_gap > 0.0:
             nt = _cap_far_params(lv_pos[u], lv_pos[v], planes, plane_gap, sd, ts, nt)
+            if plane_snap < plane_gap:
+                nt = _cap_far_params(lv_pos[u], lv_pos[v], planes, plane_snap, sd, ts, nt)
         tries += 1
         n0 = cnt[0]
         sv_v = lf_v[:n1].copy()
@@ -1440,35 +1448,39 @@ def _fix_caps_under(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, l
         best_q = -1.0
         best_k = -1
         kept = False
-        for k in range(nt):
-            near = False
-            for pl in range(planes.shape[0]):
-                sp = -planes[pl, 3]
-                for c in range(3):
-                    sp += planes[pl, c] * (lv_pos[u, c] + ts[k] * (lv_pos[v, c] - lv_pos[u, c]))
-                if abs(sp) < plane_gap:
-                    near = True
-            if near:
-                continue
-            dk, qk, clean = _try_cap(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
-                                     cut, ncut, u, v, ts[k], sin_fix)
-            if qk < 0.0:
-                return int(qk)
-            if clean and dk < 0:
-                kept = True  # no thin face at the new vertex: nothing later can do better
+        # points at least plane_gap from every plane first; only if none helps, those nearer than that but
+        # beyond plane_snap
+        for tier in range(2):
+            if tier == 1 and (kept or best_k >= 0 or plane_snap >= plane_gap):
                 break
-            if dk < best_d or (dk == best_d and best_k >= 0 and qk > best_q):
-                best_d = dk
-                best_q = qk
-                best_k = k
-            # undo
-            lf_v[:n1] = sv_v
-            lf_changed[:n1] = sv_changed
-            lf_bary[:n1] = sv_bary
-            for h in range(n1, cnt[1]):
-                lf_alive[h] = False
-            cnt[0] = n0
-            cnt[1] = n1
+            for k in range(nt):
+                dmin = 1e300
+                for pl in range(planes.shape[0]):
+                    sp = -planes[pl, 3]
+                    for c in range(3):
+                        sp += planes[pl, c] * (lv_pos[u, c] + ts[k] * (lv_pos[v, c] - lv_pos[u, c]))
+                    dmin = min(dmin, abs(sp))
+                if (dmin < plane_gap) if tier == 0 else (dmin < plane_snap or dmin >= plane_gap):
+                    continue
+                dk, qk, clean = _try_cap(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed,
+                                         cnt, cut, ncut, u, v, ts[k], sin_fix)
+                if qk < 0.0:
+                    return int(qk)
+                if clean and dk < 0:
+                    kept = True  # no thin face at the new vertex: nothing later can do better
+                    break
+                if dk < best_d or (dk == best_d and best_k >= 0 and qk > best_q):
+                    best_d = dk
+                    best_q = qk
+                    best_k = k
+                # undo
+                lf_v[:n1] = sv_v
+                lf_changed[:n1] = sv_changed
+                lf_bary[:n1] = sv_bary
+                for h in range(n1, cnt[1]):
+                    lf_alive[h] = False
+                cnt[0] = n0
+                cnt[1] = n1
         if best_k >= 0 and not kept:
             _try_cap(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut, u, v,
                      ts[best_k], sin_fix)
@@ -1477,20 +1489,22 @@ def _fix_caps_under(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, l
 
 @njit(cache=True, nogil=True)
 def _fix_caps(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut,
-              snap_base, snap_rel, snap_cap, sin_fix, planes, plane_gap):
+              snap_base, snap_rel, snap_cap, sin_fix, planes, plane_gap, plane_snap):
     """Split the long edge of changed faces whose smallest angle has a sine under ``sin_fix`` (see above) where
     that leaves fewer faces under 1 degree, or else under ``sin_fix``. Costs one pass over the faces when there
-    is no such face. A point closer than ``plane_gap`` to one of the step's (unbounded) planes is not tried: the
-    next step, which goes on about along them, would snap its cut to it. Returns 0, or a negative status on a
-    full buffer."""
-    ts = np.empty(_CAP_OFFSETS.shape[0] + 2 * planes.shape[0])
+    is no such face. A point closer than ``plane_gap`` to one of the step's (unbounded) planes is tried only
+    where no farther point helps, and one closer than ``plane_snap`` never: the next step, which goes on about
+    along them, would snap its cut to it. Returns 0, or a negative status on a full buffer."""
+    ts = np.empty(_CAP_OFFSETS.shape[0] + 4 * planes.shape[0])
     # faces under 1 degree first, then those under sin_fix: the tries are few
     r = _fix_caps_under(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut,
-                        snap_base, snap_rel, snap_cap, sin_fix, planes, plane_gap, ts, 0.0, _SIN_1DEG, 0)
+                        snap_base, snap_rel, snap_cap, sin_fix, planes, plane_gap, plane_snap, ts, 0.0, _SIN_1DEG,
+                        0)
     if r < 0 or sin_fix <= _SIN_1DEG:
         return min(r, 0)
     r = _fix_caps_under(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut,
-                        snap_base, snap_rel, snap_cap, sin_fix, planes, plane_gap, ts, _SIN_1DEG, sin_fix, r)
+                        snap_base, snap_rel, snap_cap, sin_fix, planes, plane_gap, plane_snap, ts, _SIN_1DEG,
+                        sin_fix, r)
     return min(r, 0)
 
 
@@ -1785,7 +1799,8 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
             counts[STATUS] = r
             return
         r = _fix_caps(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut,
-                      ncut_box[0], snap_base, snap_rel, snap_cap, _SIN_FIX, planes, 2.0 * snap_plane)
+                      ncut_box[0], snap_base, snap_rel, snap_cap, _SIN_FIX, planes, 2.0 * snap_plane,
+                      snap_plane)
         if r < 0:
             counts[STATUS] = r
             return
@@ -1815,7 +1830,7 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
             counts[STATUS] = r
             return
         r = _fix_caps(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut,
-                      ncut_box[0], snap_base, snap_rel, snap_cap, _SIN_1DEG, planes, 0.0)
+                      ncut_box[0], snap_base, snap_rel, snap_cap, _SIN_1DEG, planes, 0.0, 0.0)
         if r < 0:
             counts[STATUS] = r
             return
