@@ -402,11 +402,17 @@ def _apply_piece(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_c
     nlv = cnt[0]
     nlf = cnt[1]
     # 1. Signed distances, snapped to the plane.
+    lo = 1e300
+    hi = -1e300
     for v in range(nlv):
         sv = plane[0] * lv_pos[v, 0] + plane[1] * lv_pos[v, 1] + plane[2] * lv_pos[v, 2] - plane[3]
         if abs(sv) < snap_plane:
             sv = 0.0
         s[v] = sv
+        lo = min(lo, sv)
+        hi = max(hi, sv)
+    if lo > 0.0 or hi < 0.0:
+        return 0  # the plane misses the local mesh (the box's tip side, say, where the tip runs outside it)
     for f in range(nlf):
         if not lf_alive[f]:
             continue
