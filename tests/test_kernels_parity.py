@@ -116,6 +116,11 @@ def test_pieces_kernel_region_is_the_swept_quad():
         assert (cons[:, :3] @ x - cons[:, 3]).max() > 0
 
 
+def planar_area(t):
+    """Signed area of triangle t (3 x 3) seen from +z."""
+    return 0.5 * np.cross(t[1] - t[0], t[2] - t[0])[2]
+
+
 # -- Steiner points ----------------------------------------------------------------------------------------------
 
 
@@ -318,8 +323,7 @@ def test_a_cap_beside_a_thin_root_is_split_on_its_long_edge():
     cnt = np.array([len(ids), len(tris)], np.int64)
     cut = np.array([[loc[3848], loc[469], 0], [loc[3844], loc[3848], 0]], np.int64)
     assert reference_min_angle_sine(*lv_pos[lf_v[0]]) < kernels._SIN_1DEG
-    area = lambda t: 0.5 * np.cross(t[1] - t[0], t[2] - t[0])[2]
-    area_in = sum(area(lv_pos[lf_v[f]]) for f in range(len(tris)))
+    area_in = sum(planar_area(lv_pos[lf_v[f]]) for f in range(len(tris)))
     r = kernels._fix_caps(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, 2,
                           0.05 * cap, 0.05, cap, kernels._SIN_1DEG, np.zeros((0, 4)), 0.0, 0.0)
     assert r == 0
@@ -334,9 +338,9 @@ def test_a_cap_beside_a_thin_root_is_split_on_its_long_edge():
     assert count.max() <= 2
     directed = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
     assert len(np.unique(directed, axis=0)) == len(directed)
-    assert sum(area(lv_pos[f]) for f in faces) == pytest.approx(area_in, rel=1e-12)
+    assert sum(planar_area(lv_pos[f]) for f in faces) == pytest.approx(area_in, rel=1e-12)
     for f in fa:
-        assert area(lv_pos[lf_v[f]]) > 0
+        assert planar_area(lv_pos[lf_v[f]]) > 0
         r = roots[lf_root[f]]
         assert lf_bary[f].min() >= -1e-12
         np.testing.assert_allclose(lf_bary[f] @ r, lv_pos[lf_v[f]], atol=1e-15)
@@ -408,9 +412,9 @@ def test_a_cap_at_a_cut_tip_beside_an_edge_is_split_nearer_the_plane_than_twice_
     assert count.max() <= 2
     directed = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
     assert len(np.unique(directed, axis=0)) == len(directed)
-    area = lambda t: 0.5 * np.cross(t[1] - t[0], t[2] - t[0])[2]
-    assert sum(area(lv_pos[f]) for f in faces) == pytest.approx(area(roots[0]) + area(roots[1]), rel=1e-12)
+    roots_area = planar_area(roots[0]) + planar_area(roots[1])
+    assert sum(planar_area(lv_pos[f]) for f in faces) == pytest.approx(roots_area, rel=1e-12)
     for f in fa:
-        assert area(lv_pos[lf_v[f]]) > 0
+        assert planar_area(lv_pos[lf_v[f]]) > 0
         assert lf_bary[f].min() >= -1e-12
         np.testing.assert_allclose(lf_bary[f] @ roots[lf_root[f]], lv_pos[lf_v[f]], atol=1e-15)
