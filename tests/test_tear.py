@@ -371,6 +371,37 @@ def test_destructive_tear_with_the_tip_inside_the_tissue_clips_the_notch_along_t
     assert trimesh.Trimesh(p, f, process=False).euler_number == 1  # one opening, from the top over the edge
 
 
+
+def test_destructive_curved_tear_with_the_tip_inside_the_tissue_clips_the_notch_at_every_mitre():
+    # The same as above along a curve (mitred boxes, their wedges' tip sides among the pieces), leaving the slab
+    # through its side wall at an angle: the notch's floor is the tip's path, its sides the gap's sides.
+    pos, faces = slab()
+    w, z_tip = 0.002, -0.006
+    path = [(x, 0.004 * math.sin(150.0 * (x - 0.036))) for x in np.arange(0.036, 0.0701, 0.002)]
+    mesh, engine, _ = tear(pos, faces, vertical_stroke(path, z_tip, 0.02), width=w)
+    p, f = assert_valid(mesh, pos, faces, new_slivers=1)  # one face under 1 degree: see the strict xfail above
+    tol = engine.tol.snap_cap
+    poly = np.array(path)
+
+    def to_path(xy):
+        d = np.full(len(xy), np.inf)
+        for a, c in zip(poly[:-1], poly[1:]):
+            t = np.clip(((xy - a) @ (c - a)) / ((c - a) @ (c - a)), 0, 1)
+            d = np.minimum(d, np.linalg.norm(xy - (a + t[:, None] * (c - a)), axis=1))
+        return d
+
+    cen = p[f].mean(axis=1)
+    wall = np.abs(cen[:, 0] - 0.06) < 1e-12
+    inside = (to_path(cen[:, :2]) < w / 2 - tol) & (cen[:, 2] > z_tip + tol)
+    assert not (wall & inside).any(), "a face inside the notch survived on the wall"
+    b = lips(mesh, faces)
+    on_wall = np.abs(p[b, 0] - 0.06) < 1e-12
+    on_side = np.abs(to_path(p[b, :2]) - w / 2) <= tol
+    on_tip_path = np.abs(p[b, 2] - z_tip) <= tol
+    assert on_wall.sum() >= 4 and (on_side | on_tip_path)[on_wall].all(), "the notch's edge is jagged"
+    assert (p[b[on_wall], 2] >= z_tip - tol).all(), "the notch goes deeper than the tip"
+    assert trimesh.Trimesh(p, f, process=False).euler_number == 1
+
 # -- attributes ------------------------------------------------------------------------------------------------
 
 
