@@ -116,6 +116,33 @@ def test_pieces_kernel_region_is_the_swept_quad():
         assert (cons[:, :3] @ x - cons[:, 3]).max() > 0
 
 
+
+def test_every_destructive_piece_lies_in_a_box_slab():
+    """plan_step keeps, for a destructive step, only the faces near a box's slab: every piece (the slab's sides,
+    the end caps, the tip and end sides, the mitre wedge's) must lie inside one, checked on points sampled on
+    each piece's region along a random wandering stroke."""
+    rng = np.random.default_rng(3)
+    w = 0.004
+    tip, up = np.zeros(3), np.array([0.0, 0.0, 0.03])
+    prev, checked = None, 0
+    for _ in range(40):
+        step = rng.normal(size=3) * [0.002, 0.002, 0.0005]
+        tip1, up1 = tip + step, up + rng.normal(size=3) * 0.002
+        p = step_pieces(tip, tip + up, tip1, tip1 + up1, w, prev, 1e-9, 0.0)
+        if p is None:
+            continue
+        for k in range(len(p.planes)):
+            n, d = p.planes[k, :3], p.planes[k, 3]
+            x = rng.uniform(p.lo - 0.01, p.hi + 0.01, (4000, 3))
+            x -= (x @ n - d)[:, None] * n
+            cons = p.cons[k][: p.ncons[k]]
+            x = x[((x @ cons[:, :3].T - cons[:, 3]) <= 0).all(axis=1)]
+            slab = np.abs(x @ p.boxes[:, :3].T - p.boxes[:, 3]) <= p.boxes[:, 4] + 1e-12
+            assert slab.any(axis=1).all(), f"piece {k} leaves every box's slab"
+            checked += len(x)
+        tip, up, prev = tip1, up1, p.box_end
+    assert checked > 10000
+
 def planar_area(t):
     """Signed area of triangle t (3 x 3) seen from +z."""
     return 0.5 * np.cross(t[1] - t[0], t[2] - t[0])[2]
