@@ -148,6 +148,58 @@ def planar_area(t):
     return 0.5 * np.cross(t[1] - t[0], t[2] - t[0])[2]
 
 
+def planar_local_mesh(xy, roots, tris, cap):
+    """A local mesh in z = 0 for the quality kernels: vertices ``xy`` (name -> coordinates in snap caps, in
+    order), ``roots`` (corner-name triples of the root faces) and ``tris`` ((corner names, root index)), a face
+    changed when its root is 0, every corner's barycentric coordinates those of its position in its root.
+    Returns (loc, roots' corner positions, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed,
+    cnt)."""
+    ids = list(xy)
+    loc = {g: i for i, g in enumerate(ids)}
+    nv, nf = 16, 16
+    lv_pos = np.zeros((nv, 3))
+    for g, (x, y) in xy.items():
+        lv_pos[loc[g]] = (x * cap, y * cap, 0.0)
+    lv_glob = np.full(nv, -1, np.int64)
+    lv_glob[:len(ids)] = np.arange(len(ids))  # all existing vertices
+    rpos = [np.array([lv_pos[loc[g]] for g in r]) for r in roots]
+    lf_v = np.zeros((nf, 3), np.int64)
+    lf_alive = np.zeros(nf, np.bool_)
+    lf_root = np.zeros(nf, np.int64)
+    lf_tag = np.zeros(nf, np.int64)
+    lf_bary = np.zeros((nf, 3, 3))
+    lf_changed = np.zeros(nf, np.bool_)
+
+    def bary(p, r):
+        m = np.stack([r[1] - r[0], r[2] - r[0]], 1)[:2]
+        b12 = np.linalg.solve(m, (p - r[0])[:2])
+        return np.array([1 - b12.sum(), b12[0], b12[1]])
+
+    for f, (tri, r) in enumerate(tris):
+        lf_v[f] = [loc[g] for g in tri]
+        lf_alive[f] = True
+        lf_root[f] = lf_tag[f] = r
+        lf_changed[f] = r == 0
+        lf_bary[f] = [bary(lv_pos[loc[g]], rpos[r]) for g in tri]
+    cnt = np.array([len(ids), len(tris)], np.int64)
+    return loc, rpos, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt
+
+
+def assert_patch_is_sound(lv_pos, lf_v, lf_bary, lf_root, fa, roots, area):
+    """The faces ``fa`` form a manifold, consistently oriented patch of the given area, every corner where its
+    root's barycentric coordinates say."""
+    faces = lf_v[fa]
+    _, count = edge_counts(faces)
+    assert count.max() <= 2
+    directed = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    assert len(np.unique(directed, axis=0)) == len(directed)
+    assert sum(planar_area(lv_pos[f]) for f in faces) == pytest.approx(area, rel=1e-12)
+    for f in fa:
+        assert planar_area(lv_pos[lf_v[f]]) > 0
+        assert lf_bary[f].min() >= -1e-12
+        np.testing.assert_allclose(lf_bary[f] @ roots[lf_root[f]], lv_pos[lf_v[f]], atol=1e-15)
+
+
 # -- Steiner points ----------------------------------------------------------------------------------------------
 
 
@@ -319,35 +371,10 @@ def test_a_cap_beside_a_thin_root_is_split_on_its_long_edge():
     from lacero_server.tear import kernels
     xy = {469: (0.0, 0.0), 1599: (38.75, 0.0), 3844: (6.54, 1.11), 3848: (3.36, 0.57), 9: (20.0, -30.0)}
     ids = list(xy)
-    loc = {g: i for i, g in enumerate(ids)}
     cap = 1e-3
-    nv, nf = 16, 16
-    lv_pos = np.zeros((nv, 3))
-    for g, (x, y) in xy.items():
-        lv_pos[loc[g]] = (x * cap, y * cap, 0.0)
-    lv_glob = np.full(nv, -1, np.int64)
-    lv_glob[:len(ids)] = ids
-    roots = [np.array([lv_pos[loc[g]] for g in (469, 1599, 3844)]), np.array([lv_pos[loc[g]] for g in (469, 9, 1599)])]
     tris = [((3848, 469, 1599), 0), ((3844, 3848, 1599), 0), ((469, 9, 1599), 1)]
-    lf_v = np.zeros((nf, 3), np.int64)
-    lf_alive = np.zeros(nf, np.bool_)
-    lf_root = np.zeros(nf, np.int64)
-    lf_tag = np.zeros(nf, np.int64)
-    lf_bary = np.zeros((nf, 3, 3))
-    lf_changed = np.zeros(nf, np.bool_)
-
-    def bary(p, r):
-        m = np.stack([r[1] - r[0], r[2] - r[0]], 1)[:2]
-        b12 = np.linalg.solve(m, (p - r[0])[:2])
-        return np.array([1 - b12.sum(), b12[0], b12[1]])
-
-    for f, (tri, r) in enumerate(tris):
-        lf_v[f] = [loc[g] for g in tri]
-        lf_alive[f] = True
-        lf_root[f] = lf_tag[f] = r
-        lf_changed[f] = r == 0
-        lf_bary[f] = [bary(lv_pos[loc[g]], roots[r]) for g in tri]
-    cnt = np.array([len(ids), len(tris)], np.int64)
+    loc, roots, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt = planar_local_mesh(
+        xy, [(469, 1599, 3844), (469, 9, 1599)], tris, cap)
     cut = np.array([[loc[3848], loc[469], 0], [loc[3844], loc[3848], 0]], np.int64)
     assert reference_min_angle_sine(*lv_pos[lf_v[0]]) < kernels._SIN_1DEG
     area_in = sum(planar_area(lv_pos[lf_v[f]]) for f in range(len(tris)))
@@ -360,17 +387,7 @@ def test_a_cap_beside_a_thin_root_is_split_on_its_long_edge():
     assert cnt[0] == len(ids) + 1  # one point, on the edge 469-1599
     p = lv_pos[len(ids)]
     assert abs(p[1]) < 1e-15 and 0 < p[0] < 38.75 * cap
-    # a manifold, consistently oriented patch over the same area, every corner where its root's coordinates say
-    _, count = edge_counts(faces)
-    assert count.max() <= 2
-    directed = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    assert len(np.unique(directed, axis=0)) == len(directed)
-    assert sum(planar_area(lv_pos[f]) for f in faces) == pytest.approx(area_in, rel=1e-12)
-    for f in fa:
-        assert planar_area(lv_pos[lf_v[f]]) > 0
-        r = roots[lf_root[f]]
-        assert lf_bary[f].min() >= -1e-12
-        np.testing.assert_allclose(lf_bary[f] @ r, lv_pos[lf_v[f]], atol=1e-15)
+    assert_patch_is_sound(lv_pos, lf_v, lf_bary, lf_root, fa, roots, area_in)
 
 
 def test_a_cap_at_a_cut_tip_beside_an_edge_is_split_nearer_the_plane_than_twice_its_snap():
@@ -383,40 +400,14 @@ def test_a_cap_at_a_cut_tip_beside_an_edge_is_split_nearer_the_plane_than_twice_
     cap = 1e-3
     xy = {"A": (0.0, 0.0), "B": (114.06, 0.0), "C": (107.87, 92.39), "T": (34.32, 0.95), "N": (57.0, -80.0)}
     ids = list(xy)
-    loc = {g: i for i, g in enumerate(ids)}
     # the cut's plane, upright, through T and 0.4 snap caps from A (2.2 from B)
     tx, ty = xy["T"]
     th = np.arctan2(ty, tx) - np.arcsin(0.4 / np.hypot(tx, ty))
     planes = np.array([[np.sin(th), -np.cos(th), 0.0, -0.4 * cap]])
 
     def run(plane_snap):
-        nv, nf = 16, 16
-        lv_pos = np.zeros((nv, 3))
-        for g, (x, y) in xy.items():
-            lv_pos[loc[g]] = (x * cap, y * cap, 0.0)
-        lv_glob = np.full(nv, -1, np.int64)
-        lv_glob[:len(ids)] = np.arange(len(ids))
-        roots = [np.array([lv_pos[loc[g]] for g in "ABC"]), np.array([lv_pos[loc[g]] for g in "BAN"])]
-        tris = [("ABT", 0), ("BCT", 0), ("CAT", 0), ("BAN", 1)]
-        lf_v = np.zeros((nf, 3), np.int64)
-        lf_alive = np.zeros(nf, np.bool_)
-        lf_root = np.zeros(nf, np.int64)
-        lf_tag = np.zeros(nf, np.int64)
-        lf_bary = np.zeros((nf, 3, 3))
-        lf_changed = np.zeros(nf, np.bool_)
-
-        def bary(p, r):
-            m = np.stack([r[1] - r[0], r[2] - r[0]], 1)[:2]
-            b12 = np.linalg.solve(m, (p - r[0])[:2])
-            return np.array([1 - b12.sum(), b12[0], b12[1]])
-
-        for f, (tri, r) in enumerate(tris):
-            lf_v[f] = [loc[g] for g in tri]
-            lf_alive[f] = True
-            lf_root[f] = lf_tag[f] = r
-            lf_changed[f] = r == 0
-            lf_bary[f] = [bary(lv_pos[loc[g]], roots[r]) for g in tri]
-        cnt = np.array([len(ids), len(tris)], np.int64)
+        loc, roots, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt = planar_local_mesh(
+            xy, ["ABC", "BAN"], [("ABT", 0), ("BCT", 0), ("CAT", 0), ("BAN", 1)], cap)
         cut = np.array([[loc["A"], loc["T"], 0]], np.int64)
         assert reference_min_angle_sine(*lv_pos[lf_v[0]]) < kernels._SIN_1DEG
         r = kernels._fix_caps(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, 1,
@@ -435,13 +426,4 @@ def test_a_cap_at_a_cut_tip_beside_an_edge_is_split_nearer_the_plane_than_twice_
     p = lv_pos[len(ids)]
     assert abs(p[1]) < 1e-15 and 0 < p[0] < xy["B"][0] * cap
     assert cap <= abs(planes[0, :3] @ p - planes[0, 3]) < 2.0 * cap
-    _, count = edge_counts(faces)
-    assert count.max() <= 2
-    directed = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    assert len(np.unique(directed, axis=0)) == len(directed)
-    roots_area = planar_area(roots[0]) + planar_area(roots[1])
-    assert sum(planar_area(lv_pos[f]) for f in faces) == pytest.approx(roots_area, rel=1e-12)
-    for f in fa:
-        assert planar_area(lv_pos[lf_v[f]]) > 0
-        assert lf_bary[f].min() >= -1e-12
-        np.testing.assert_allclose(lf_bary[f] @ roots[lf_root[f]], lv_pos[lf_v[f]], atol=1e-15)
+    assert_patch_is_sound(lv_pos, lf_v, lf_bary, lf_root, fa, roots, planar_area(roots[0]) + planar_area(roots[1]))

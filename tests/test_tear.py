@@ -21,6 +21,16 @@ def curved_path(n=40, x0=-0.04, x1=0.04, amp=0.01):
     return [(x, amp * math.sin(2 * math.pi * (x - x0) / (x1 - x0))) for x in xs]
 
 
+
+def distance_to_polyline(xy, poly):
+    """Distance of each 2-D point in ``xy`` to the polyline ``poly`` (n, 2)."""
+    d = np.full(len(xy), np.inf)
+    for a, c in zip(poly[:-1], poly[1:]):
+        ab = c - a
+        t = np.clip(((xy - a) @ ab) / (ab @ ab), 0, 1)
+        d = np.minimum(d, np.linalg.norm(xy - (a + t[:, None] * ab), axis=1))
+    return d
+
 def lips(mesh: TissueMesh, faces_in=None):
     """Vertices on the boundary of the live mesh that were not on the input's boundary."""
     pos, faces = live(mesh)
@@ -332,11 +342,7 @@ def test_destructive_curved_tear_is_mitred_without_jags():
     b = lips(mesh, faces)
     # every edge vertex of the hole is w/2 from the stroke's polyline (no overlaps, no wedges), or on a cap
     poly = np.array(path)
-    d = np.full(len(b), np.inf)
-    for a, c in zip(poly[:-1], poly[1:]):
-        ab = c - a
-        t = np.clip(((p[b, :2] - a) @ ab) / (ab @ ab), 0, 1)
-        d = np.minimum(d, np.linalg.norm(p[b, :2] - (a + t[:, None] * ab), axis=1))
+    d = distance_to_polyline(p[b, :2], poly)
     cap = (np.linalg.norm(p[b, :2] - poly[0], axis=1) <= w / 2 + 1e-4) | \
           (np.linalg.norm(p[b, :2] - poly[-1], axis=1) <= w / 2 + 1e-4)
     err = np.abs(d[~cap] - w / 2)
@@ -371,7 +377,6 @@ def test_destructive_tear_with_the_tip_inside_the_tissue_clips_the_notch_along_t
     assert trimesh.Trimesh(p, f, process=False).euler_number == 1  # one opening, from the top over the edge
 
 
-
 def test_destructive_curved_tear_with_the_tip_inside_the_tissue_clips_the_notch_at_every_mitre():
     # The same as above along a curve (mitred boxes, their wedges' tip sides among the pieces), leaving the slab
     # through its side wall at an angle: the notch's floor is the tip's path, its sides the gap's sides.
@@ -382,21 +387,13 @@ def test_destructive_curved_tear_with_the_tip_inside_the_tissue_clips_the_notch_
     p, f = assert_valid(mesh, pos, faces, new_slivers=1)  # one face under 1 degree: see the strict xfail above
     tol = engine.tol.snap_cap
     poly = np.array(path)
-
-    def to_path(xy):
-        d = np.full(len(xy), np.inf)
-        for a, c in zip(poly[:-1], poly[1:]):
-            t = np.clip(((xy - a) @ (c - a)) / ((c - a) @ (c - a)), 0, 1)
-            d = np.minimum(d, np.linalg.norm(xy - (a + t[:, None] * (c - a)), axis=1))
-        return d
-
     cen = p[f].mean(axis=1)
     wall = np.abs(cen[:, 0] - 0.06) < 1e-12
-    inside = (to_path(cen[:, :2]) < w / 2 - tol) & (cen[:, 2] > z_tip + tol)
+    inside = (distance_to_polyline(cen[:, :2], poly) < w / 2 - tol) & (cen[:, 2] > z_tip + tol)
     assert not (wall & inside).any(), "a face inside the notch survived on the wall"
     b = lips(mesh, faces)
     on_wall = np.abs(p[b, 0] - 0.06) < 1e-12
-    on_side = np.abs(to_path(p[b, :2]) - w / 2) <= tol
+    on_side = np.abs(distance_to_polyline(p[b, :2], poly) - w / 2) <= tol
     on_tip_path = np.abs(p[b, 2] - z_tip) <= tol
     assert on_wall.sum() >= 4 and (on_side | on_tip_path)[on_wall].all(), "the notch's edge is jagged"
     assert (p[b[on_wall], 2] >= z_tip - tol).all(), "the notch goes deeper than the tip"
