@@ -148,10 +148,11 @@ def planar_area(t):
     return 0.5 * np.cross(t[1] - t[0], t[2] - t[0])[2]
 
 
-def planar_local_mesh(xy, roots, tris, cap):
+def planar_local_mesh(xy, roots, tris, cap, changed=(0,)):
     """A local mesh in z = 0 for the quality kernels: vertices ``xy`` (name -> coordinates in snap caps, in
     order), ``roots`` (corner-name triples of the root faces) and ``tris`` ((corner names, root index)), a face
-    changed when its root is 0, every corner's barycentric coordinates those of its position in its root.
+    changed when its root is in ``changed``, every corner's barycentric coordinates those of its position in its
+    root.
     Returns (loc, roots' corner positions, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed,
     cnt)."""
     ids = list(xy)
@@ -179,7 +180,7 @@ def planar_local_mesh(xy, roots, tris, cap):
         lf_v[f] = [loc[g] for g in tri]
         lf_alive[f] = True
         lf_root[f] = lf_tag[f] = r
-        lf_changed[f] = r == 0
+        lf_changed[f] = r in changed
         lf_bary[f] = [bary(lv_pos[loc[g]], rpos[r]) for g in tri]
     cnt = np.array([len(ids), len(tris)], np.int64)
     return loc, rpos, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt
@@ -427,3 +428,93 @@ def test_a_cap_at_a_cut_tip_beside_an_edge_is_split_nearer_the_plane_than_twice_
     assert abs(p[1]) < 1e-15 and 0 < p[0] < xy["B"][0] * cap
     assert cap <= abs(planes[0, :3] @ p - planes[0, 3]) < 2.0 * cap
     assert_patch_is_sound(lv_pos, lf_v, lf_bary, lf_root, fa, roots, planar_area(roots[0]) + planar_area(roots[1]))
+
+
+# -- rungs -------------------------------------------------------------------------------------------------------
+
+
+def reference_rung_distances(a, ya, b, yb, sd, ratio):
+    """Distances along both sides of a strip with narrow end ab: each gap ratio times the strip's width where it
+    starts (the width growing linearly, as measured at 3/4 of the shorter side), at least sd, up to there."""
+    lim = 0.75 * min(np.linalg.norm(ya - a), np.linalg.norm(yb - b))
+    s = np.linalg.norm(b - a)
+    far_a = a + lim * (ya - a) / np.linalg.norm(ya - a)
+    far_b = b + lim * (yb - b) / np.linalg.norm(yb - b)
+    grow = (np.linalg.norm(far_b - far_a) - s) / lim
+    if grow <= 0:
+        return []
+    out, x = [], 0.0
+    while len(out) < 8:
+        x += max(ratio * (s + grow * x), sd)
+        if x > lim:
+            break
+        out.append(x)
+    return out
+
+
+def test_rung_distances_match_their_reference():
+    from lacero_server.tear import kernels
+    rng = np.random.default_rng(17)
+    xs = np.empty(kernels._MAX_RUNGS)
+    seen = set()
+    for _ in range(300):
+        a = rng.normal(size=3)
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        b = a + rng.choice([1e-3, 0.05, 0.5]) * rng.normal(size=3)
+        ya = a + rng.uniform(0.5, 3.0) * d
+        yb = b + rng.uniform(0.5, 3.0) * (d + rng.normal(scale=rng.choice([0.01, 0.1, 0.5]), size=3))
+        sd = rng.choice([1e-4, 1e-2, 0.3])
+        ratio = rng.choice(kernels._RUNG_RATIOS)
+        n = kernels._rung_distances(a, ya, b, yb, sd, ratio, xs)
+        ref = reference_rung_distances(a, ya, b, yb, sd, ratio)
+        np.testing.assert_allclose(xs[:n], ref, rtol=1e-12, atol=1e-15)
+        seen.add(min(n, 2))
+    assert seen == {0, 1, 2}  # sides that meet, one rung, several
+
+
+def test_a_needle_left_by_a_cut_near_a_thin_corner_is_mended_by_rungs():
+    """A cut (x = 3 snap caps) across the thin corner V of a root of 3.4 degrees (V, B, C) keeps a strip whose
+    narrow end c1 c2 is 0.18 snap caps: its triangulation (c1, B, C), (c1, C, c2) has a face of 0.6 degrees, and
+    no flip, split of its long edge or point inside the root mends it. Points on the strip's two sides, c1 -> B
+    and c2 -> C, do; the faces of the roots beyond them, (V, N1, B) and (V, C, N2), are split at the same points
+    and stay above 1 degree."""
+    from lacero_server.tear import kernels
+    cap = 1e-3
+    xy = {"V": (0.0, 0.0), "B": (40.0, 0.0), "C": (20.0, 1.2), "c1": (3.0, 0.0), "c2": (3.0, 0.18),
+          "N1": (20.0, -30.0), "e1": (3.0, -4.5), "N2": (5.0, 20.0), "e2": (3.0, 12.0)}
+    tris = [(("c1", "B", "C"), 0), (("c1", "C", "c2"), 0), (("c1", "e1", "N1"), 1), (("c1", "N1", "B"), 1),
+            (("c2", "C", "N2"), 2), (("c2", "N2", "e2"), 2)]
+    loc, roots, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt = planar_local_mesh(
+        xy, ["VBC", ("V", "N1", "B"), ("V", "C", "N2")], tris, cap, changed=(0, 1, 2))
+    cut = np.array([[loc["c1"], loc["c2"], 0], [loc["e1"], loc["c1"], 0], [loc["c2"], loc["e2"], 0]], np.int64)
+    n_in = cnt[0]
+    area = sum(planar_area(lv_pos[lf_v[f]]) for f in range(len(tris)))
+    assert reference_min_angle_sine(*lv_pos[lf_v[1]]) < kernels._SIN_1DEG
+    assert kernels._rail(lf_v, lf_alive, lf_root, cnt[1], cut, 3, 1, loc["c1"], loc["C"]) == loc["B"]
+    assert kernels._rail(lf_v, lf_alive, lf_root, cnt[1], cut, 3, 1, loc["c2"], loc["C"]) == loc["C"]
+    # nothing else mends it
+    for sin_fix in (kernels._SIN_1DEG, kernels._SIN_FIX):
+        state = [x.copy() for x in (lv_pos, lf_v, lf_alive, lf_bary, lf_changed, cnt)]
+        assert kernels._fix_caps(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut,
+                                 3, 0.222 * cap, 0.03, cap, sin_fix, np.zeros((0, 4)), 0.0, 0.0) == 0
+        fa = np.flatnonzero(lf_alive[:cnt[1]])
+        assert min(reference_min_angle_sine(*lv_pos[f]) for f in lf_v[fa]) < kernels._SIN_1DEG
+        lv_pos, lf_v, lf_alive, lf_bary, lf_changed, cnt = state
+    r = kernels._fix_needles(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, 3,
+                             0.222 * cap, 0.03, cap)
+    assert r == 0
+    fa = np.flatnonzero(lf_alive[:cnt[1]])
+    assert min(reference_min_angle_sine(*lv_pos[f]) for f in lf_v[fa]) > kernels._SIN_1DEG
+    # the new points pair up, one on each side, at the same distance from the cut's two ends
+    new = lv_pos[n_in:cnt[0]] / cap
+    on_b = new[np.abs(new[:, 1]) < 1e-12]
+    on_c = new[np.abs(new[:, 1]) >= 1e-12]
+    assert len(on_b) == len(on_c) >= 1
+    assert np.all((on_b[:, 0] > 3.0) & (on_b[:, 0] < 40.0))
+    side = np.subtract(xy["C"], xy["c2"])
+    off = on_c[:, :2] - xy["c2"]
+    assert np.allclose(off[:, 0] * side[1] - off[:, 1] * side[0], 0.0, atol=1e-9)  # on c2 -> C
+    np.testing.assert_allclose(np.sort(on_b[:, 0] - 3.0), np.sort(np.linalg.norm(on_c[:, :2] - xy["c2"], axis=1)),
+                               rtol=1e-9)
+    assert_patch_is_sound(lv_pos, lf_v, lf_bary, lf_root, fa, roots, area)

@@ -256,12 +256,10 @@ def test_random_strokes_over_many_seeds_keep_every_other_invariant(width):
             assert engine.defects == 0
 
 
-@pytest.mark.xfail(strict=True, reason="known gap: over other seeds, 0-8 new faces under 1 degree remain per mesh "
+@pytest.mark.xfail(strict=True, reason="known gap: over other seeds, 0-1 new faces under 1 degree remain per mesh "
                    "after six random strokes; summed over seeds 100-107 at width 0: sphere 1, creased box 1, thin "
-                   "plate 2 (were 1, 3, 3): cuts through roots of 1-3.5 degrees that earlier steps made; at width "
-                   "0.002: 8, 19, 4 (were 14, 17, 5): mostly a corner opposite a lip edge shorter than the snap cap "
-                   "(often at a box's corner), which a later end cap crossing the thin face multiplies, or a cap "
-                   "whose edges are all cut or lip edges")
+                   "plate 2: cuts through roots of 1-3.5 degrees that earlier steps made; at width 0.002: 1, 1, 3 "
+                   "(were 8, 19, 4 before rungs and the 3-degree cap splits of destructive steps)")
 def test_random_strokes_over_many_seeds_leave_no_new_slivers():
     left = {}
     for width in (0.0, 0.002):

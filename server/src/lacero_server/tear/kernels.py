@@ -128,6 +128,13 @@ def _point_segment_dist(p, a, b):
 
 
 @njit(cache=True, nogil=True)
+def _pt(pos, i):
+    """Row i of ``pos`` as a tuple, for the small helpers here (they index points either way): unlike a row
+    view, it needs no reference counting, which costs more than their arithmetic where they are called often."""
+    return pos[i, 0], pos[i, 1], pos[i, 2]
+
+
+@njit(cache=True, nogil=True)
 def _dist(a, b):
     x = a[0] - b[0]
     y = a[1] - b[1]
@@ -200,40 +207,72 @@ def _new_face(lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, src, v0
 @njit(cache=True, nogil=True)
 def _split_edge(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, a, b, t):
     """Insert a vertex on edge {a, b} at parameter t from a; split every face on the edge. Returns its id."""
-    x = np.empty(3)
-    for k in range(3):
-        x[k] = lv_pos[a, k] + t * (lv_pos[b, k] - lv_pos[a, k])
-    xv = _new_vertex(lv_pos, lv_glob, cnt, x)
+    xv = _edge_vertex(lv_pos, lv_glob, cnt, a, b, t)
     if xv < 0:
         return -2
     nlf = cnt[1]
-    bx = np.empty(3)
     for f in range(nlf):
         if not lf_alive[f]:
             continue
         i = _face_edge_slot(lf_v, f, a, b)
-        if i < 0:
-            continue
-        i1 = (i + 1) % 3
-        i2 = (i + 2) % 3
-        v1 = lf_v[f, i1]
-        v2 = lf_v[f, i2]
-        tt = t if lf_v[f, i] == a else 1.0 - t
-        for k in range(3):
-            bx[k] = (1.0 - tt) * lf_bary[f, i, k] + tt * lf_bary[f, i1, k]
-        g = _new_face(lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, f, xv, v1, v2)
-        if g < 0:
+        # (the call only for a face on the edge: passing the arrays costs more than the test)
+        if i >= 0 and _split_at(lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, f, i, a, xv, t) < 0:
             return -1
-        for k in range(3):
-            lf_bary[g, 0, k] = bx[k]
-            lf_bary[g, 1, k] = lf_bary[f, i1, k]
-            lf_bary[g, 2, k] = lf_bary[f, i2, k]
-        # face f keeps corners i and i2; its corner i1 becomes x.
-        lf_v[f, i1] = xv
-        for k in range(3):
-            lf_bary[f, i1, k] = bx[k]
-        lf_changed[f] = True
     return xv
+
+
+@njit(cache=True, nogil=True)
+def _split_edge_of(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, fs, nfs, a, b, t):
+    """_split_edge when the caller knows the faces on the edge: ``fs[:nfs]``, all of them, in increasing order
+    (so the faces are split, and new ones made, in the same order)."""
+    xv = _edge_vertex(lv_pos, lv_glob, cnt, a, b, t)
+    if xv < 0:
+        return -2
+    for j in range(nfs):
+        f = fs[j]
+        if _split_at(lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, f, _face_edge_slot(lf_v, f, a, b), a,
+                     xv, t) < 0:
+            return -1
+    return xv
+
+
+@njit(cache=True, nogil=True)
+def _edge_vertex(lv_pos, lv_glob, cnt, a, b, t):
+    """A new vertex on edge {a, b} at parameter t from a (as _new_vertex, written in place: no allocation);
+    -1 on a full buffer."""
+    k = cnt[0]
+    if k >= lv_pos.shape[0]:
+        return -1
+    for c in range(3):
+        lv_pos[k, c] = lv_pos[a, c] + t * (lv_pos[b, c] - lv_pos[a, c])
+    lv_glob[k] = -1
+    cnt[0] = k + 1
+    return k
+
+
+@njit(cache=True, nogil=True)
+def _split_at(lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, f, i, a, xv, t):
+    """Split face f at vertex xv on its edge from corner i (as _face_edge_slot finds it), at parameter t from a,
+    one end of the edge. Returns the new face, or -1 on a full buffer."""
+    i1 = (i + 1) % 3
+    i2 = (i + 2) % 3
+    v1 = lf_v[f, i1]
+    v2 = lf_v[f, i2]
+    tt = t if lf_v[f, i] == a else 1.0 - t
+    g = _new_face(lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, f, xv, v1, v2)
+    if g < 0:
+        return -1
+    # face f keeps corners i and i2; its corner i1 becomes x (coordinate by coordinate: each is read before
+    # it is overwritten)
+    for k in range(3):
+        bx = (1.0 - tt) * lf_bary[f, i, k] + tt * lf_bary[f, i1, k]
+        lf_bary[g, 0, k] = bx
+        lf_bary[g, 1, k] = lf_bary[f, i1, k]
+        lf_bary[g, 2, k] = lf_bary[f, i2, k]
+        lf_bary[f, i1, k] = bx
+    lf_v[f, i1] = xv
+    lf_changed[f] = True
+    return g
 
 
 @njit(cache=True, nogil=True)
@@ -641,24 +680,30 @@ def _apply_piece(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_c
 @njit(cache=True, nogil=True)
 def _min_angle_cos(pa, pb, pc):
     """Largest cosine of the three angles of triangle abc (1.0 for a degenerate one)."""
+    # each side's length once (a side's length is the same bits from either end: the differences only change
+    # sign)
+    lab = _dist(pa, pb)
+    lbc = _dist(pb, pc)
+    lca = _dist(pc, pa)
+    if lab <= 0.0 or lbc <= 0.0 or lca <= 0.0:
+        return 1.0
     worst = -1.0
     for i in range(3):
         if i == 0:
             o, p, q = pa, pb, pc
+            nu, nv = lab, lca
         elif i == 1:
             o, p, q = pb, pc, pa
+            nu, nv = lbc, lab
         else:
             o, p, q = pc, pa, pb
+            nu, nv = lca, lbc
         u0 = p[0] - o[0]
         u1 = p[1] - o[1]
         u2 = p[2] - o[2]
         v0 = q[0] - o[0]
         v1 = q[1] - o[1]
         v2 = q[2] - o[2]
-        nu = np.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
-        nv = np.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
-        if nu <= 0.0 or nv <= 0.0:
-            return 1.0
         c = (u0 * v0 + u1 * v1 + u2 * v2) / (nu * nv)
         if c > worst:
             worst = c
@@ -713,9 +758,9 @@ def _flip_improves(pu, pv, pa, pb):
     n2 = _cross(pb, pv, pa)
     if n1[0] * n0[0] + n1[1] * n0[1] + n1[2] * n0[2] <= 0.0 or n2[0] * n0[0] + n2[1] * n0[1] + n2[2] * n0[2] <= 0.0:
         return False  # not convex: the flip would fold the surface
-    old = max(_min_angle_cos(pu, pv, pa), _min_angle_cos(pv, pu, pb))
-    new = max(_min_angle_cos(pu, pb, pa), _min_angle_cos(pb, pv, pa))
-    return new < old - 1e-9
+    lim = max(_min_angle_cos(pu, pv, pa), _min_angle_cos(pv, pu, pb)) - 1e-9
+    # both new faces must be under it: the second is not needed when the first is not
+    return _min_angle_cos(pu, pb, pa) < lim and _min_angle_cos(pb, pv, pa) < lim
 
 
 @njit(cache=True, nogil=True)
@@ -1302,7 +1347,12 @@ def _cap_far_params(pu, pv, planes, gap, sd, out, n):
 @njit(cache=True, nogil=True)
 def _thin_score(pa, pb, pc, sin_fix):
     """_THIN_WEIGHT for a face under 1 degree, plus 1 for one under ``sin_fix``."""
-    q = _sin_min_angle(pa, pb, pc)
+    return _thin_weight(_sin_min_angle(pa, pb, pc), sin_fix)
+
+
+@njit(cache=True, nogil=True)
+def _thin_weight(q, sin_fix):
+    """_thin_score of a face whose smallest angle has sine q."""
     n = 0
     if q < _SIN_1DEG:
         n += _THIN_WEIGHT
@@ -1332,53 +1382,140 @@ def _flippable(lf_v, lf_alive, lf_root, lf_changed, nlf, cut, ncut, f, u, v):
 
 
 @njit(cache=True, nogil=True)
+def _save_face(lf_v, lf_bary, lf_changed, f, sv, sv_bary, n):
+    """Keep face f (id, corners, changed flag) in row n of ``sv`` and its barycentric coordinates in
+    ``sv_bary``, for _fix_caps_under's undo. Returns n + 1."""
+    sv[n, 0] = f
+    for i in range(3):
+        sv[n, 1 + i] = lf_v[f, i]
+        for k in range(3):
+            sv_bary[n, i, k] = lf_bary[f, i, k]
+    sv[n, 4] = lf_changed[f]
+    return n + 1
+
+
+@njit(cache=True, nogil=True)
+def _undo(lf_v, lf_alive, lf_bary, lf_changed, cnt, sv, sv_bary, nsv, n0, n1):
+    """Put back the faces saved in rows ``[:nsv]`` of ``sv`` and ``sv_bary`` (see _save_face) and drop every
+    vertex and face made since the local mesh had n0 vertices and n1 faces."""
+    for r in range(nsv):
+        h = sv[r, 0]
+        for i in range(3):
+            lf_v[h, i] = sv[r, 1 + i]
+            for c in range(3):
+                lf_bary[h, i, c] = sv_bary[r, i, c]
+        lf_changed[h] = sv[r, 4] != 0
+    for h in range(n1, cnt[1]):
+        lf_alive[h] = False
+    cnt[0] = n0
+    cnt[1] = n1
+
+
+@njit(cache=True, nogil=True)
+def _cap_flip_partner(lf_v, lf_alive, lf_root, lf_changed, nlf, cut, ncut, h, xv, inc, m):
+    """For _try_cap: the face across face h's edge opposite xv and the corner that edge starts at, where the
+    edge may be flipped (uncut, a changed face of h's root across it, and the flip makes a new edge at xv,
+    whose faces are ``inc[:m]``); (-1, -1) where it may not. It depends on the faces' corners only."""
+    _, p, q = _opposite(lf_v, h, xv)
+    if _is_cut(cut, ncut, p, q):
+        return -1, -1
+    g, jg = _edge_partner(lf_v, lf_alive, nlf, p, q)
+    if g < 0 or not lf_changed[g] or lf_root[g] != lf_root[h]:
+        return -1, -1
+    b = lf_v[g, (jg + 2) % 3]
+    if b == xv or _has_edge_among(lf_v, inc, m, xv, b):
+        return -1, -1
+    return g, jg
+
+
+@njit(cache=True, nogil=True)
 def _try_cap(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut, u, v, t,
-             sin_fix):
+             sin_fix, fs, nfs, before, pre, inc, sv, sv_bary):
     """Split edge uv at t, then flip the edges opposite the new vertex where that raises the smallest angle (as
     _improve_angles does; every face this changes or makes has the new vertex as a corner). Returns (score of
     the faces made minus that of the faces they replace, as _thin_score sums it; smallest sine of the faces at
-    the new vertex; whether none of them is thin), or (0, status, False) with a status < 0 on a full buffer."""
+    the new vertex; whether none of them is thin; how many faces were saved), or (0, status, False, saved)
+    with a status < 0 on a full buffer.
+
+    ``fs[:nfs]`` are the faces on uv in increasing order and ``before`` their score; the caller has saved them
+    in rows ``[:nfs]`` of ``sv`` and ``sv_bary`` (see _save_face), and each face a flip changes is saved after
+    them. ``pre`` holds what _cap_flip_partner found for each of the split's faces before any flip, -2 where not
+    yet known: it is the same for every t, the mesh being the same before each try. ``inc`` is scratch."""
     nlf = cnt[1]
-    before = 0
-    for g in range(nlf):
-        if lf_alive[g] and _face_edge_slot(lf_v, g, u, v) >= 0:
-            before += _thin_score(lv_pos[lf_v[g, 0]], lv_pos[lf_v[g, 1]], lv_pos[lf_v[g, 2]], sin_fix)
-    xv = _split_edge(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, u, v, t)
+    nsv = nfs
+    xv = _split_edge_of(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, fs, nfs, u, v,
+                        t)
     if xv == -1:
-        return 0, float(FULL_FACES), False
+        return 0, float(FULL_FACES), False, nsv
     if xv == -2:
-        return 0, float(FULL_VERTICES), False
+        return 0, float(FULL_VERTICES), False, nsv
+    # The faces at the new vertex, in order (no other face has it): the split keeps the faces on the edge and
+    # makes new ones after them, and a flip turns one more face towards it. Looking among them alone (not all
+    # local faces) visits them in the order a scan of the local mesh would.
+    m = 0
+    for j in range(nfs):
+        inc[m] = fs[j]
+        m += 1
+    for h in range(nlf, cnt[1]):
+        inc[m] = h
+        m += 1
     nlf = cnt[1]
+    fresh = True  # no flip yet: the faces are those of any try's split
     for _ in range(8):
         flipped = False
-        for h in range(nlf):
-            if not lf_alive[h] or not lf_changed[h]:
+        j = 0
+        while j < m:
+            h = inc[j]
+            j += 1
+            if fresh and pre[j - 1, 0] != -2:
+                g = pre[j - 1, 0]
+                jg = pre[j - 1, 1]
+            else:
+                g, jg = _cap_flip_partner(lf_v, lf_alive, lf_root, lf_changed, nlf, cut, ncut, h, xv, inc, m)
+                if fresh:
+                    pre[j - 1, 0] = g
+                    pre[j - 1, 1] = jg
+            if g < 0:
                 continue
             ix, p, q = _opposite(lf_v, h, xv)
-            if ix < 0:
-                continue
-            if _is_cut(cut, ncut, p, q):
-                continue
-            g, jg = _edge_partner(lf_v, lf_alive, nlf, p, q)
-            if g < 0 or not lf_changed[g] or lf_root[g] != lf_root[h]:
-                continue
             b = lf_v[g, (jg + 2) % 3]
-            if b == xv or _has_edge(lf_v, lf_alive, nlf, xv, b):
+            if not _flip_improves(_pt(lv_pos, p), _pt(lv_pos, q), _pt(lv_pos, xv), _pt(lv_pos, b)):
                 continue
-            if not _flip_improves(lv_pos[p], lv_pos[q], lv_pos[xv], lv_pos[b]):
-                continue
-            before += _thin_score(lv_pos[q], lv_pos[p], lv_pos[b], sin_fix)
+            before += _thin_score(_pt(lv_pos, q), _pt(lv_pos, p), _pt(lv_pos, b), sin_fix)
+            # g joins the faces at the new vertex, in order: after h, a scan would still reach it this round
+            k = m
+            while k > 0 and inc[k - 1] >= g:
+                k -= 1
+            if k == m or inc[k] != g:  # (only a degenerate face could be there already)
+                nsv = _save_face(lf_v, lf_bary, lf_changed, g, sv, sv_bary, nsv)
+                for r in range(m, k, -1):
+                    inc[r] = inc[r - 1]
+                inc[k] = g
+                m += 1
+                if k < j:
+                    j += 1
             _flip(lf_v, lf_bary, h, (ix + 1) % 3, g, jg)
             flipped = True
+            fresh = False
         if not flipped:
             break
     after = 0
     worst = 1.0
-    for g in range(nlf):
-        if lf_alive[g] and (lf_v[g, 0] == xv or lf_v[g, 1] == xv or lf_v[g, 2] == xv):
-            after += _thin_score(lv_pos[lf_v[g, 0]], lv_pos[lf_v[g, 1]], lv_pos[lf_v[g, 2]], sin_fix)
-            worst = min(worst, _sin_min_angle(lv_pos[lf_v[g, 0]], lv_pos[lf_v[g, 1]], lv_pos[lf_v[g, 2]]))
-    return after - before, worst, after == 0
+    for j in range(m):
+        g = inc[j]
+        q = _sin_min_angle(_pt(lv_pos, lf_v[g, 0]), _pt(lv_pos, lf_v[g, 1]), _pt(lv_pos, lf_v[g, 2]))
+        after += _thin_weight(q, sin_fix)
+        worst = min(worst, q)
+    return after - before, worst, after == 0, nsv
+
+
+@njit(cache=True, nogil=True)
+def _has_edge_among(lf_v, fs, n, a, b):
+    """Whether one of the faces ``fs[:n]`` has edge {a, b}."""
+    for j in range(n):
+        if _face_edge_slot(lf_v, fs[j], a, b) >= 0:
+            return True
+    return False
 
 
 @njit(cache=True, nogil=True)
@@ -1392,7 +1529,7 @@ def _fix_caps_under(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, l
         if not lf_alive[f] or not lf_changed[f]:
             f += 1
             continue
-        qf = _sin_min_angle(lv_pos[lf_v[f, 0]], lv_pos[lf_v[f, 1]], lv_pos[lf_v[f, 2]])
+        qf = _sin_min_angle(_pt(lv_pos, lf_v[f, 0]), _pt(lv_pos, lf_v[f, 1]), _pt(lv_pos, lf_v[f, 2]))
         if qf >= lim or qf < lim_lo:
             f += 1
             continue
@@ -1400,9 +1537,9 @@ def _fix_caps_under(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, l
         ia = 0
         cmin = 2.0
         for i in range(3):
-            o = lv_pos[lf_v[f, i]]
-            p = lv_pos[lf_v[f, (i + 1) % 3]]
-            q = lv_pos[lf_v[f, (i + 2) % 3]]
+            o = _pt(lv_pos, lf_v[f, i])
+            p = _pt(lv_pos, lf_v[f, (i + 1) % 3])
+            q = _pt(lv_pos, lf_v[f, (i + 2) % 3])
             nu = _dist(p, o)
             nv = _dist(q, o)
             if nu <= 0.0 or nv <= 0.0:
@@ -1447,9 +1584,27 @@ def _fix_caps_under(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, l
                 nt = _cap_far_params(lv_pos[u], lv_pos[v], planes, plane_snap, sd, ts, nt)
         tries += 1
         n0 = cnt[0]
-        sv_v = lf_v[:n1].copy()
-        sv_changed = lf_changed[:n1].copy()
-        sv_bary = lf_bary[:n1].copy()
+        # scratch for _try_cap, in one allocation: the faces on uv, those at the new vertex, what it found
+        # before any flip, and the faces it saves (few: a try changes only faces at the new vertex, and the undo
+        # puts back just those). A try's faces are among the n1 + (faces on uv) <= 2 n1 after its split (the
+        # local mesh's buffers are sized for the whole step, far more).
+        ws = np.empty((2 * n1, 9), np.int64)
+        fs = ws[:, 0]
+        inc = ws[:, 1]
+        pre = ws[:, 2:4]
+        sv = ws[:, 4:9]
+        sv_bary = np.empty((2 * n1, 3, 3))
+        # each try starts from this mesh: the faces on uv, their score and their saved state are the same for all
+        nfs = 0
+        before = 0
+        for h in range(n1):
+            if lf_alive[h] and _face_edge_slot(lf_v, h, u, v) >= 0:
+                fs[nfs] = h
+                before += _thin_score(_pt(lv_pos, lf_v[h, 0]), _pt(lv_pos, lf_v[h, 1]), _pt(lv_pos, lf_v[h, 2]),
+                                      sin_fix)
+                nfs = _save_face(lf_v, lf_bary, lf_changed, h, sv, sv_bary, nfs)
+        for j in range(2 * nfs):
+            pre[j, 0] = -2
         best_d = 0
         best_q = -1.0
         best_k = -1
@@ -1468,8 +1623,9 @@ def _fix_caps_under(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, l
                     dmin = min(dmin, abs(sp))
                 if (dmin < plane_gap) if tier == 0 else (dmin < plane_snap or dmin >= plane_gap):
                     continue
-                dk, qk, clean = _try_cap(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed,
-                                         cnt, cut, ncut, u, v, ts[k], sin_fix)
+                dk, qk, clean, nsv = _try_cap(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
+                                              lf_changed, cnt, cut, ncut, u, v, ts[k], sin_fix, fs, nfs, before,
+                                              pre, inc, sv, sv_bary)
                 if qk < 0.0:
                     return int(qk)
                 if clean and dk < 0:
@@ -1479,17 +1635,10 @@ def _fix_caps_under(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, l
                     best_d = dk
                     best_q = qk
                     best_k = k
-                # undo
-                lf_v[:n1] = sv_v
-                lf_changed[:n1] = sv_changed
-                lf_bary[:n1] = sv_bary
-                for h in range(n1, cnt[1]):
-                    lf_alive[h] = False
-                cnt[0] = n0
-                cnt[1] = n1
+                _undo(lf_v, lf_alive, lf_bary, lf_changed, cnt, sv, sv_bary, nsv, n0, n1)
         if best_k >= 0 and not kept:
             _try_cap(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut, u, v,
-                     ts[best_k], sin_fix)
+                     ts[best_k], sin_fix, fs, nfs, before, pre, inc, sv, sv_bary)
     return tries
 
 
@@ -1512,6 +1661,279 @@ def _fix_caps(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_chan
                         snap_base, snap_rel, snap_cap, sin_fix, planes, plane_gap, plane_snap, ts, _SIN_1DEG,
                         sin_fix, r)
     return min(r, 0)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Needles: a face under 1 degree whose shortest edge is cut.
+#
+# A face that an earlier step left thin (a cap of 2 to 6 degrees, say) and that this step cuts near one of its
+# thin corners keeps a strip: its two sides run on from the cut's two crossings, a fraction of a snap cap
+# apart, and part at the corner's few degrees. Every triangulation of the strip's own corners has a needle
+# whose tip, far from the cut, sees the short cut edge under 1 degree, and no flip, cap split or Steiner point
+# inside that face mends it. Rungs do: points on both sides of the strip at growing distances from the cut
+# (each gap a few times the strip's width there), joined across by flips. The sides are the root's edges, so
+# the faces beyond them are split at the same points, and they too must come out no thinner.
+
+_RUNG_RATIOS = np.array([24.0, 12.0, 6.0])  # rung gaps, in strip widths: the fewest rungs first
+_MAX_RUNGS = 8
+_MAX_NEEDLES = 4  # most needles one step tries to mend
+
+
+@njit(cache=True, nogil=True)
+def _rail(lf_v, lf_alive, lf_root, nlf, cut, ncut, f, a, x):
+    """The side of the strip from vertex a: walk around a from face f's edge a -> x across uncut edges into
+    faces of f's root, to the first edge a -> y with a face of another root beyond it. Returns y, or -1 when
+    that edge is cut, has no face beyond it in the local mesh (a split would leave a T-junction) or the walk
+    goes on too long."""
+    cur = f
+    y = x
+    for _ in range(6):
+        if _is_cut(cut, ncut, a, y):
+            return -1
+        g = -1
+        for h in range(nlf):
+            if h != cur and lf_alive[h] and _face_edge_slot(lf_v, h, a, y) >= 0:
+                g = h
+                break
+        if g < 0:
+            return -1
+        if lf_root[g] != lf_root[cur]:
+            return y
+        z = -1
+        for i in range(3):
+            if lf_v[g, i] != a and lf_v[g, i] != y:
+                z = lf_v[g, i]
+        cur = g
+        y = z
+    return -1
+
+
+@njit(cache=True, nogil=True)
+def _has_new(lf_v, h, n0):
+    """Whether face h has a vertex made since the local mesh had ``n0`` vertices."""
+    return lf_v[h, 0] >= n0 or lf_v[h, 1] >= n0 or lf_v[h, 2] >= n0
+
+
+@njit(cache=True, nogil=True)
+def _split_rail(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, u, w, xs, nx, on,
+                non, rf, nrf):
+    """Split edge u -> w at distances ``xs[:nx]`` from u, one point after the other. ``on[:non]`` are the faces
+    on the edge, in increasing order (scratch: it ends holding those on the last piece); the faces made are
+    appended to ``rf[:nrf]``. Returns the new count of ``rf``, or a negative status on a full buffer."""
+    elen = _dist(lv_pos[u], lv_pos[w])
+    done = 0.0
+    for k in range(nx):
+        n1 = cnt[1]
+        xv = _split_edge_of(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, on, non,
+                            u, w, (xs[k] - done) / (elen - done))
+        if xv == -1:
+            return FULL_FACES
+        if xv == -2:
+            return FULL_VERTICES
+        # the rest of the edge, xv -> w, is on one of each split face's two halves
+        m = 0
+        for j in range(non):
+            if _face_edge_slot(lf_v, on[j], xv, w) >= 0:
+                on[m] = on[j]
+                m += 1
+        for h in range(n1, cnt[1]):
+            rf[nrf] = h
+            nrf += 1
+            if _face_edge_slot(lf_v, h, xv, w) >= 0:
+                on[m] = h
+                m += 1
+        non = m
+        u = xv
+        done = xs[k]
+    return nrf
+
+
+@njit(cache=True, nogil=True)
+def _try_rungs(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut,
+               a, ya, b, yb, xs, nx, rf, nrf, before):
+    """Split the strip's sides a -> ya and b -> yb at distances ``xs[:nx]`` from a and from b, then flip the
+    edges opposite the new vertices where that raises the smallest angle (within one root, as _try_cap does).
+    ``rf[:nrf]`` are the alive faces of the roots on either side of the two sides, in increasing order, and
+    ``before`` the score of those on the sides; every face the try changes or makes is among them, or is
+    appended. Returns what _try_cap returns, for the faces at the new vertices."""
+    n0 = cnt[0]
+    on = np.empty(2 * nx + 2, np.int64)
+    for side in range(2):
+        u = a if side == 0 else b
+        w = ya if side == 0 else yb
+        non = 0
+        for j in range(nrf):
+            if _face_edge_slot(lf_v, rf[j], u, w) >= 0:
+                on[non] = rf[j]
+                non += 1
+        nrf = _split_rail(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, u, w, xs,
+                          nx, on, non, rf, nrf)
+        if nrf < 0:
+            return 0, float(nrf), False
+    for _ in range(8):
+        flipped = False
+        for j in range(nrf):
+            h = rf[j]
+            if not lf_changed[h]:
+                continue
+            for i in range(3):
+                xv = lf_v[h, i]
+                if xv < n0:
+                    continue
+                p = lf_v[h, (i + 1) % 3]
+                q = lf_v[h, (i + 2) % 3]
+                if _is_cut(cut, ncut, p, q):
+                    continue
+                g = -1
+                jg = -1
+                for k in range(nrf):
+                    jg = _edge_corner(lf_v, rf[k], p, q)
+                    if jg >= 0:
+                        g = rf[k]
+                        break
+                if g < 0 or not lf_changed[g] or lf_root[g] != lf_root[h]:
+                    continue
+                c = lf_v[g, (jg + 2) % 3]
+                if c == xv or _has_edge_among(lf_v, rf, nrf, xv, c):
+                    continue
+                if not _flip_improves(_pt(lv_pos, p), _pt(lv_pos, q), _pt(lv_pos, xv), _pt(lv_pos, c)):
+                    continue
+                if not _has_new(lf_v, g, n0):
+                    before += _thin_score(_pt(lv_pos, q), _pt(lv_pos, p), _pt(lv_pos, c), _SIN_1DEG)
+                _flip(lf_v, lf_bary, h, (i + 1) % 3, g, jg)
+                flipped = True
+                break
+        if not flipped:
+            break
+    after = 0
+    worst = 1.0
+    for j in range(nrf):
+        g = rf[j]
+        if _has_new(lf_v, g, n0):
+            q = _sin_min_angle(_pt(lv_pos, lf_v[g, 0]), _pt(lv_pos, lf_v[g, 1]), _pt(lv_pos, lf_v[g, 2]))
+            after += _thin_weight(q, _SIN_1DEG)
+            worst = min(worst, q)
+    return after - before, worst, after == 0
+
+
+@njit(cache=True, nogil=True)
+def _rung_distances(pa, pya, pb, pyb, sd, ratio, xs):
+    """Where to put the rungs along sides a -> ya and b -> yb of a strip whose cut end ab is its narrowest:
+    each gap ``ratio`` times the strip's width where it starts, and at least sd, up to 3/4 of the shorter
+    side. Returns how many (0 when the sides do not part)."""
+    la = _dist(pa, pya)
+    lb = _dist(pb, pyb)
+    lim = 0.75 * min(la, lb)
+    s = _dist(pa, pb)
+    # how fast the strip widens: the ends' distance at a common distance along both sides
+    pax = np.empty(3)
+    pbx = np.empty(3)
+    for k in range(3):
+        pax[k] = pa[k] + lim * (pya[k] - pa[k]) / la
+        pbx[k] = pb[k] + lim * (pyb[k] - pb[k]) / lb
+    grow = (_dist(pax, pbx) - s) / lim
+    if grow <= 0.0:
+        return 0
+    n = 0
+    x = 0.0
+    while n < xs.shape[0]:
+        x += max(ratio * (s + grow * x), sd)
+        if x > lim:
+            break
+        xs[n] = x
+        n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _fix_needles(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut,
+                 snap_base, snap_rel, snap_cap):
+    """Mend changed faces under 1 degree whose shortest edge is cut with rungs (see above), where a try leaves
+    fewer faces under 1 degree. Returns 0, or a negative status on a full buffer."""
+    xs = np.empty(_MAX_RUNGS)
+    tries = 0
+    f = 0
+    while f < cnt[1] and tries < _MAX_NEEDLES:
+        if not lf_alive[f] or not lf_changed[f]:
+            f += 1
+            continue
+        ff = f
+        f += 1
+        if _sin_min_angle(_pt(lv_pos, lf_v[ff, 0]), _pt(lv_pos, lf_v[ff, 1]), _pt(lv_pos, lf_v[ff, 2])) >= _SIN_1DEG:
+            continue
+        # the shortest edge a -> b, opposite the needle's tip
+        i0 = 0
+        lmin = 1e300
+        for i in range(3):
+            le = _dist(lv_pos[lf_v[ff, i]], lv_pos[lf_v[ff, (i + 1) % 3]])
+            if le < lmin:
+                lmin = le
+                i0 = i
+        a = lf_v[ff, i0]
+        b = lf_v[ff, (i0 + 1) % 3]
+        tip = lf_v[ff, (i0 + 2) % 3]
+        if not _is_cut(cut, ncut, a, b):
+            continue
+        n1 = cnt[1]
+        ya = _rail(lf_v, lf_alive, lf_root, n1, cut, ncut, ff, a, tip)
+        yb = _rail(lf_v, lf_alive, lf_root, n1, cut, ncut, ff, b, tip)
+        if ya < 0 or yb < 0 or ya == yb or ya == b or yb == a:
+            continue
+        tries += 1
+        n0 = cnt[0]
+        # the faces of the roots on either side of the strip's two sides (a try changes no other face), their
+        # saved state, and the score of those on the sides: the same for every try
+        roots = np.full(4, -1, np.int64)
+        nroots = 0
+        before = 0
+        for h in range(n1):
+            if lf_alive[h] and (_face_edge_slot(lf_v, h, a, ya) >= 0 or _face_edge_slot(lf_v, h, b, yb) >= 0):
+                before += _thin_score(_pt(lv_pos, lf_v[h, 0]), _pt(lv_pos, lf_v[h, 1]), _pt(lv_pos, lf_v[h, 2]),
+                                      _SIN_1DEG)
+                known = False
+                for k in range(nroots):
+                    known = known or roots[k] == lf_root[h]
+                if not known and nroots < 4:
+                    roots[nroots] = lf_root[h]
+                    nroots += 1
+        rf = np.empty(n1 + 4 * _MAX_RUNGS + 4, np.int64)
+        nrf0 = 0
+        for h in range(n1):
+            if lf_alive[h]:
+                for k in range(nroots):
+                    if lf_root[h] == roots[k]:
+                        rf[nrf0] = h
+                        nrf0 += 1
+                        break
+        sv = np.empty((nrf0, 5), np.int64)
+        sv_bary = np.empty((nrf0, 3, 3))
+        for j in range(nrf0):
+            _save_face(lf_v, lf_bary, lf_changed, rf[j], sv, sv_bary, j)
+        sd = _snap_dist(min(_dist(lv_pos[a], lv_pos[ya]), _dist(lv_pos[b], lv_pos[yb])), snap_base, snap_rel,
+                        snap_cap)
+        best_d = 0
+        best_q = -1.0
+        best_r = -1
+        for r in range(_RUNG_RATIOS.shape[0]):
+            nx = _rung_distances(lv_pos[a], lv_pos[ya], lv_pos[b], lv_pos[yb], sd, _RUNG_RATIOS[r], xs)
+            if nx == 0:
+                continue
+            dk, qk, clean = _try_rungs(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed,
+                                       cnt, cut, ncut, a, ya, b, yb, xs, nx, rf, nrf0, before)
+            if qk < 0.0:
+                return int(qk)
+            if dk < best_d or (dk == best_d and best_r >= 0 and qk > best_q):
+                best_d = dk
+                best_q = qk
+                best_r = r
+            _undo(lf_v, lf_alive, lf_bary, lf_changed, cnt, sv, sv_bary, nrf0, n0, n1)
+            if clean and dk < 0:
+                break  # no thin face at the new vertices: nothing later can do better
+        if best_r >= 0:
+            nx = _rung_distances(lv_pos[a], lv_pos[ya], lv_pos[b], lv_pos[yb], sd, _RUNG_RATIOS[best_r], xs)
+            _try_rungs(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut,
+                       a, ya, b, yb, xs, nx, rf, nrf0, before)
+    return 0
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -1835,8 +2257,17 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
         if r < 0:
             counts[STATUS] = r
             return
+        # Caps under 3 degrees too: a face the step leaves at a few degrees beside the gap is cut by the next
+        # box's sides or cap into a needle that only rungs can mend, and not always. Points there keep away
+        # from the slab's two sides, which the next step cuts along.
         r = _fix_caps(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut,
-                      ncut_box[0], snap_base, snap_rel, snap_cap, _SIN_1DEG, planes, 0.0, 0.0)
+                      ncut_box[0], snap_base, snap_rel, snap_cap, _SIN_FIX, planes[:2], 2.0 * snap_plane,
+                      snap_plane)
+        if r < 0:
+            counts[STATUS] = r
+            return
+        r = _fix_needles(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut,
+                         ncut_box[0], snap_base, snap_rel, snap_cap)
         if r < 0:
             counts[STATUS] = r
             return
