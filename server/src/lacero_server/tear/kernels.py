@@ -2232,6 +2232,11 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
         if r < 0:
             counts[STATUS] = r
             return
+        r = _fix_needles(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut,
+                         ncut_box[0], snap_base, snap_rel, snap_cap)
+        if r < 0:
+            counts[STATUS] = r
+            return
         r = _split_fans(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, cut, ncut_box[0], planes,
                         out_lip_v, out_lip_dir, nlip_box)
         if r < 0:
