@@ -433,6 +433,18 @@ def test_a_cap_at_a_cut_tip_beside_an_edge_is_split_nearer_the_plane_than_twice_
 # -- rungs -------------------------------------------------------------------------------------------------------
 
 
+def assert_cap_splits_leave_a_sliver(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
+                                     cut, cap):
+    """_fix_caps, under 1 degree and under 3, on copies of the local mesh, leaves a face under 1 degree."""
+    from lacero_server.tear import kernels
+    for sin_fix in (kernels._SIN_1DEG, kernels._SIN_FIX):
+        pos, fv, alive, bary, changed, n = (x.copy() for x in (lv_pos, lf_v, lf_alive, lf_bary, lf_changed, cnt))
+        assert kernels._fix_caps(pos, lv_glob.copy(), fv, alive, lf_root.copy(), lf_tag.copy(), bary, changed, n,
+                                 cut, len(cut), 0.222 * cap, 0.03, cap, sin_fix, np.zeros((0, 4)), 0.0, 0.0) == 0
+        fa = np.flatnonzero(alive[:n[1]])
+        assert min(reference_min_angle_sine(*pos[f]) for f in fv[fa]) < kernels._SIN_1DEG
+
+
 def reference_rung_distances(a, ya, b, yb, sd, ratio):
     """Distances along both sides of a strip with narrow end ab: each gap ratio times the strip's width where it
     starts (the width growing linearly, as measured at 3/4 of the shorter side), at least sd, up to there."""
@@ -493,14 +505,8 @@ def test_a_needle_left_by_a_cut_near_a_thin_corner_is_mended_by_rungs():
     assert reference_min_angle_sine(*lv_pos[lf_v[1]]) < kernels._SIN_1DEG
     assert kernels._rail(lf_v, lf_alive, lf_root, cnt[1], cut, 3, 1, loc["c1"], loc["C"]) == loc["B"]
     assert kernels._rail(lf_v, lf_alive, lf_root, cnt[1], cut, 3, 1, loc["c2"], loc["C"]) == loc["C"]
-    # nothing else mends it
-    for sin_fix in (kernels._SIN_1DEG, kernels._SIN_FIX):
-        state = [x.copy() for x in (lv_pos, lf_v, lf_alive, lf_bary, lf_changed, cnt)]
-        assert kernels._fix_caps(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut,
-                                 3, 0.222 * cap, 0.03, cap, sin_fix, np.zeros((0, 4)), 0.0, 0.0) == 0
-        fa = np.flatnonzero(lf_alive[:cnt[1]])
-        assert min(reference_min_angle_sine(*lv_pos[f]) for f in lf_v[fa]) < kernels._SIN_1DEG
-        lv_pos, lf_v, lf_alive, lf_bary, lf_changed, cnt = state
+    assert_cap_splits_leave_a_sliver(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
+                                     cut, cap)  # nothing else mends it
     r = kernels._fix_needles(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, 3,
                              0.222 * cap, 0.03, cap)
     assert r == 0
@@ -518,3 +524,42 @@ def test_a_needle_left_by_a_cut_near_a_thin_corner_is_mended_by_rungs():
     np.testing.assert_allclose(np.sort(on_b[:, 0] - 3.0), np.sort(np.linalg.norm(on_c[:, :2] - xy["c2"], axis=1)),
                                rtol=1e-9)
     assert_patch_is_sound(lv_pos, lf_v, lf_bary, lf_root, fa, roots, area)
+
+
+# -- apexes ------------------------------------------------------------------------------------------------------
+
+
+def test_a_new_point_just_beyond_a_snap_from_a_long_edge_is_moved_onto_it():
+    """After random strokes on the creased box (seed 101, step 36), in the plane: the cut P -> X -> Q turns at X,
+    a point the step made 0.96 snap caps from the root's long edge AB, beyond the snap. The cap (A, B, X) has
+    0.75 and 0.67 degrees at A and B; no split of AB mends it (each half keeps its angle at A or B) and no flip
+    does. Moving X onto AB does: the cap goes and the face across AB is split at X."""
+    from lacero_server.tear import kernels
+    cap = 1e-3
+    xy = {"A": (0.0, 0.0), "B": (155.0, 0.0), "C": (124.0, 62.0), "P": (60.0, 30.0), "Q": (147.25, 15.5),
+          "X": (73.0, 0.96), "N": (77.0, -60.0)}
+    tris = [("ABX", 0), ("AXP", 0), ("XBQ", 0), ("XQC", 0), ("XCP", 0), ("ANB", 1)]
+    loc, roots, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt = planar_local_mesh(
+        xy, ["ABC", "ANB"], tris, cap)
+    lv_glob[loc["X"]] = -1  # made by the step
+    cut = np.array([[loc["P"], loc["X"], 0], [loc["X"], loc["Q"], 0]], np.int64)
+    area = planar_area(roots[0]) + planar_area(roots[1])
+    assert reference_min_angle_sine(*lv_pos[lf_v[0]]) < kernels._SIN_1DEG
+    assert_cap_splits_leave_a_sliver(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
+                                     cut, cap)
+    n_in = cnt[0]
+    assert kernels._fix_apexes(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, 2,
+                               cap) == 0
+    assert cnt[0] == n_in  # no new point: X moved
+    np.testing.assert_allclose(lv_pos[loc["X"]], (0.073, 0.0, 0.0), rtol=0, atol=1e-15)
+    fa = np.flatnonzero(lf_alive[:cnt[1]])
+    assert len(fa) == len(tris)  # the cap went, the face across AB was split in two
+    assert min(reference_min_angle_sine(*lv_pos[f]) for f in lf_v[fa]) > kernels._SIN_1DEG
+    assert_patch_is_sound(lv_pos, lf_v, lf_bary, lf_root, fa, roots, area)
+    # an existing vertex there never moves
+    loc, roots, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt = planar_local_mesh(
+        xy, ["ABC", "ANB"], tris, cap)
+    before = lv_pos.copy()
+    assert kernels._fix_apexes(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, 2,
+                               cap) == 0
+    np.testing.assert_array_equal(lv_pos, before)

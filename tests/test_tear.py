@@ -259,8 +259,8 @@ def test_random_strokes_over_many_seeds_keep_every_other_invariant(width):
 @pytest.mark.xfail(strict=True, reason="known gap: over other seeds, 0-1 new faces under 1 degree remain per mesh "
                    "after six random strokes; summed over seeds 100-107 at width 0: sphere 0, creased box 0, thin "
                    "plate 2 (were 1, 1, 2 before rungs): cuts through caps of 1-2 degrees that earlier steps made; "
-                   "at width 0.002: 1, 1, 3 (were 8, 19, 4 before rungs and the 3-degree cap splits of destructive "
-                   "steps): caps whose apex is a fraction of a snap cap from their long edge")
+                   "at width 0.002: 1, 0, 3 (were 8, 19, 4 before rungs, apexes and the 3-degree cap splits of "
+                   "destructive steps): a thin corner of a root with a vertex the cut left on one of its sides")
 def test_random_strokes_over_many_seeds_leave_no_new_slivers():
     left = {}
     for width in (0.0, 0.002):

@@ -22,7 +22,8 @@ region). Pieces are applied one after the other, each with the same elementary, 
 Uncut diagonals inside one input face are then flipped where that widens the smallest angle, and where no
 triangulation of the vertices there avoids a thin face, a Steiner point inside that face is fanned to the
 polygon of faces around it (see "Steiner points" below), or one on its long edge splits both faces there (see
-"caps" below).
+"caps" below), or a point the step made just beyond a snap from a long edge is moved onto it ("apexes"), or
+points on both sides of a strip cut from a thin face join them across ("needles").
 
 Width 0 then splits every vertex on a cut edge into one copy per fan of faces that the cut separates:
 interior points of the tear get one vertex per side, its end points stay single (a slit closed at its
@@ -1519,6 +1520,28 @@ def _has_edge_among(lf_v, fs, n, a, b):
 
 
 @njit(cache=True, nogil=True)
+def _widest_corner(lv_pos, lf_v, f):
+    """The corner of face f with the widest angle (the smallest cosine; a corner with a zero-length side is
+    skipped)."""
+    ia = 0
+    cmin = 2.0
+    for i in range(3):
+        o = _pt(lv_pos, lf_v[f, i])
+        p = _pt(lv_pos, lf_v[f, (i + 1) % 3])
+        q = _pt(lv_pos, lf_v[f, (i + 2) % 3])
+        nu = _dist(p, o)
+        nv = _dist(q, o)
+        if nu <= 0.0 or nv <= 0.0:
+            continue
+        cs = ((p[0] - o[0]) * (q[0] - o[0]) + (p[1] - o[1]) * (q[1] - o[1]) + (p[2] - o[2]) * (q[2] - o[2])) \
+            / (nu * nv)
+        if cs < cmin:
+            cmin = cs
+            ia = i
+    return ia
+
+
+@njit(cache=True, nogil=True)
 def _fix_caps_under(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut,
                     snap_base, snap_rel, snap_cap, sin_fix, planes, plane_gap, plane_snap, ts, lim_lo, lim,
                     tries):
@@ -1533,22 +1556,8 @@ def _fix_caps_under(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, l
         if qf >= lim or qf < lim_lo:
             f += 1
             continue
-        # the widest corner a (smallest cosine) and its opposite edge u -> v
-        ia = 0
-        cmin = 2.0
-        for i in range(3):
-            o = _pt(lv_pos, lf_v[f, i])
-            p = _pt(lv_pos, lf_v[f, (i + 1) % 3])
-            q = _pt(lv_pos, lf_v[f, (i + 2) % 3])
-            nu = _dist(p, o)
-            nv = _dist(q, o)
-            if nu <= 0.0 or nv <= 0.0:
-                continue
-            cs = ((p[0] - o[0]) * (q[0] - o[0]) + (p[1] - o[1]) * (q[1] - o[1]) + (p[2] - o[2]) * (q[2] - o[2])) \
-                / (nu * nv)
-            if cs < cmin:
-                cmin = cs
-                ia = i
+        # the widest corner a and its opposite edge u -> v
+        ia = _widest_corner(lv_pos, lf_v, f)
         a = lf_v[f, ia]
         u = lf_v[f, (ia + 1) % 3]
         v = lf_v[f, (ia + 2) % 3]
@@ -1661,6 +1670,131 @@ def _fix_caps(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_chan
                         snap_base, snap_rel, snap_cap, sin_fix, planes, plane_gap, plane_snap, ts, _SIN_1DEG,
                         sin_fix, r)
     return min(r, 0)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Apexes: a new vertex just beyond a snap from a face's long edge.
+#
+# A point the step makes (the end of a chord inside a face, say) can land a little beyond the snap distance
+# from a long edge of the face it ends up in, which leaves a cap under 1 degree at that edge's ends: no split
+# of the edge mends it (each half keeps an angle under 1 degree at its far end, and the faces across are too
+# far for a flip to help), nor any point inside. Moving the new point onto the edge does, within the snap
+# cap, where all its faces are cut from one root (so its barycentric coordinates stay exact): the cap then
+# has no area and goes, and the face across the edge is split at the point.
+
+_MAX_APEXES = 4  # most caps one step tries to mend so
+
+
+@njit(cache=True, nogil=True)
+def _cross_dot(pa, pb, pc, n):
+    """(pb - pa) x (pc - pa) . n."""
+    c = _cross(pa, pb, pc)
+    return c[0] * n[0] + c[1] * n[1] + c[2] * n[2]
+
+
+@njit(cache=True, nogil=True)
+def _fix_apexes(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut, snap_cap):
+    """Move the new widest corner of changed faces under 1 degree onto the opposite edge (see above), where it
+    is nearer than ``snap_cap`` and that leaves fewer faces under 1 degree. Returns 0, or a negative status on
+    a full buffer."""
+    inc = np.empty(cnt[1], np.int64)
+    nrm = np.empty((cnt[1], 3))
+    tries = 0
+    f = 0
+    while f < cnt[1] and tries < _MAX_APEXES:
+        ff = f
+        f += 1
+        if not lf_alive[ff] or not lf_changed[ff]:
+            continue
+        if _sin_min_angle(_pt(lv_pos, lf_v[ff, 0]), _pt(lv_pos, lf_v[ff, 1]), _pt(lv_pos, lf_v[ff, 2])) >= _SIN_1DEG:
+            continue
+        ix = _widest_corner(lv_pos, lf_v, ff)
+        x = lf_v[ff, ix]
+        u = lf_v[ff, (ix + 1) % 3]
+        v = lf_v[ff, (ix + 2) % 3]
+        if lv_glob[x] >= 0:
+            continue  # an existing vertex never moves
+        h, t = _point_segment_dist(lv_pos[x], lv_pos[u], lv_pos[v])
+        elen = _dist(lv_pos[u], lv_pos[v])
+        if h >= snap_cap or t * elen <= h or (1.0 - t) * elen <= h:
+            continue  # too far, or nearer an end: the cap is a needle there
+        nlf = cnt[1]
+        m = 0
+        same = True
+        for g in range(nlf):
+            if lf_alive[g] and (lf_v[g, 0] == x or lf_v[g, 1] == x or lf_v[g, 2] == x):
+                if lf_root[g] != lf_root[ff]:
+                    same = False
+                    break
+                inc[m] = g
+                m += 1
+        if not same:
+            continue
+        # across uv: a face to split at x, or none on a cut edge, which a destructive step's gap opened
+        g, jg = _edge_partner(lf_v, lf_alive, nlf, u, v)
+        if (g >= 0) == _is_cut(cut, ncut, u, v):
+            continue
+        w = lf_v[g, (jg + 2) % 3] if g >= 0 else -1
+        if w == x:
+            continue
+        tries += 1
+        before = 0
+        for j in range(m):
+            h2 = inc[j]
+            before += _thin_score(_pt(lv_pos, lf_v[h2, 0]), _pt(lv_pos, lf_v[h2, 1]), _pt(lv_pos, lf_v[h2, 2]),
+                                  _SIN_1DEG)
+            nrm[j] = _normal(lv_pos[lf_v[h2, 0]], lv_pos[lf_v[h2, 1]], lv_pos[lf_v[h2, 2]])
+        if g >= 0:
+            before += _thin_score(_pt(lv_pos, lf_v[g, 0]), _pt(lv_pos, lf_v[g, 1]), _pt(lv_pos, lf_v[g, 2]),
+                                  _SIN_1DEG)
+            ng = _normal(lv_pos[lf_v[g, 0]], lv_pos[lf_v[g, 1]], lv_pos[lf_v[g, 2]])
+        old0 = lv_pos[x, 0]
+        old1 = lv_pos[x, 1]
+        old2 = lv_pos[x, 2]
+        for k in range(3):
+            lv_pos[x, k] = lv_pos[u, k] + t * (lv_pos[v, k] - lv_pos[u, k])
+        after = 0
+        ok = True
+        for j in range(m):
+            h2 = inc[j]
+            if h2 == ff:
+                continue
+            if _cross_dot(lv_pos[lf_v[h2, 0]], lv_pos[lf_v[h2, 1]], lv_pos[lf_v[h2, 2]], nrm[j]) <= 0.0:
+                ok = False  # the move would fold the face over
+                break
+            after += _thin_score(_pt(lv_pos, lf_v[h2, 0]), _pt(lv_pos, lf_v[h2, 1]), _pt(lv_pos, lf_v[h2, 2]),
+                                 _SIN_1DEG)
+        if ok and g >= 0:
+            # g = (v, u, w) from its corner jg becomes (v, x, w) and (x, u, w)
+            if _cross_dot(lv_pos[v], lv_pos[x], lv_pos[w], ng) <= 0.0 or \
+                    _cross_dot(lv_pos[x], lv_pos[u], lv_pos[w], ng) <= 0.0:
+                ok = False
+            else:
+                after += _thin_score(_pt(lv_pos, v), _pt(lv_pos, x), _pt(lv_pos, w), _SIN_1DEG)
+                after += _thin_score(_pt(lv_pos, x), _pt(lv_pos, u), _pt(lv_pos, w), _SIN_1DEG)
+        if not ok or after >= before:
+            lv_pos[x, 0] = old0
+            lv_pos[x, 1] = old1
+            lv_pos[x, 2] = old2
+            continue
+        if g >= 0 and _split_at(lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, g, jg, u, x, t) < 0:
+            return FULL_FACES
+        # x's coordinates in its root, at its new place on uv (of the cap, from the same root)
+        iu = (ix + 1) % 3
+        iv = (ix + 2) % 3
+        bx0 = (1.0 - t) * lf_bary[ff, iu, 0] + t * lf_bary[ff, iv, 0]
+        bx1 = (1.0 - t) * lf_bary[ff, iu, 1] + t * lf_bary[ff, iv, 1]
+        bx2 = (1.0 - t) * lf_bary[ff, iu, 2] + t * lf_bary[ff, iv, 2]
+        for j in range(m):
+            h2 = inc[j]
+            for i in range(3):
+                if lf_v[h2, i] == x:
+                    lf_bary[h2, i, 0] = bx0
+                    lf_bary[h2, i, 1] = bx1
+                    lf_bary[h2, i, 2] = bx2
+        lf_alive[ff] = False
+        lf_changed[ff] = True
+    return 0
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -2232,6 +2366,11 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
         if r < 0:
             counts[STATUS] = r
             return
+        r = _fix_apexes(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut,
+                        ncut_box[0], snap_cap)
+        if r < 0:
+            counts[STATUS] = r
+            return
         r = _fix_needles(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut,
                          ncut_box[0], snap_base, snap_rel, snap_cap)
         if r < 0:
@@ -2268,6 +2407,11 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
         r = _fix_caps(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut,
                       ncut_box[0], snap_base, snap_rel, snap_cap, _SIN_FIX, planes[:2], 2.0 * snap_plane,
                       snap_plane)
+        if r < 0:
+            counts[STATUS] = r
+            return
+        r = _fix_apexes(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut,
+                        ncut_box[0], snap_cap)
         if r < 0:
             counts[STATUS] = r
             return
