@@ -1637,8 +1637,10 @@ def _fix_caps_under(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, l
                                               pre, inc, sv, sv_bary)
                 if qk < 0.0:
                     return int(qk)
-                if clean and dk < 0:
-                    kept = True  # no thin face at the new vertex: nothing later can do better
+                if dk < 0 and (clean or lim_lo > 0.0):
+                    # no thin face at the new vertex: nothing later can do better; and between 1 degree and
+                    # sin_fix, the first point that mends the face will do (the tries there are many)
+                    kept = True
                     break
                 if dk < best_d or (dk == best_d and best_k >= 0 and qk > best_q):
                     best_d = dk
