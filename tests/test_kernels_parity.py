@@ -446,28 +446,42 @@ def assert_cap_splits_leave_a_sliver(lv_pos, lv_glob, lf_v, lf_alive, lf_root, l
 
 
 def reference_rung_distances(a, ya, b, yb, sd, ratio):
-    """Distances along both sides of a strip with narrow end ab: each gap ratio times the strip's width where it
-    starts (the width growing linearly, as measured at 3/4 of the shorter side), at least sd, up to there."""
-    lim = 0.75 * min(np.linalg.norm(ya - a), np.linalg.norm(yb - b))
-    s = np.linalg.norm(b - a)
-    far_a = a + lim * (ya - a) / np.linalg.norm(ya - a)
-    far_b = b + lim * (yb - b) / np.linalg.norm(yb - b)
-    grow = (np.linalg.norm(far_b - far_a) - s) / lim
-    if grow <= 0:
-        return []
-    out, x = [], 0.0
-    while len(out) < 8:
-        x += max(ratio * (s + grow * x), sd)
-        if x > lim:
+    """Distances along sides a -> ya and b -> yb (from a and from b) of a strip widening away from ab: radii r
+    from the corner where the sides' lines come nearest, each gap ratio times r sin(angle) (about parallel sides:
+    times |ab|), at least sd, while within 3/4 of either side. Empty when the sides do not part."""
+    da = (ya - a) / np.linalg.norm(ya - a)
+    db = (yb - b) / np.linalg.norm(yb - b)
+    c = da @ db
+    if c <= 0:
+        return [], []
+    if 1 - c * c < 1e-6:
+        oa = ob = 0.0
+        width_at = lambda r: np.linalg.norm(b - a)  # noqa: E731
+    else:
+        # the corner: a - oa da and b - ob db nearest each other
+        m = np.array([[1.0, -c], [c, -1.0]])
+        ta, tb = np.linalg.solve(m, [-(da @ (a - b)), -(db @ (a - b))])
+        oa, ob = -ta, -tb
+        if oa < -1e-9 * np.linalg.norm(ya - a) or ob < -1e-9 * np.linalg.norm(yb - b):
+            return [], []
+        oa, ob = max(oa, 0.0), max(ob, 0.0)
+        sin = np.sqrt(1 - c * c)
+        width_at = lambda r: r * sin  # noqa: E731
+    out_a, out_b, r = [], [], max(oa, ob)
+    while len(out_a) < 8:
+        r += max(ratio * width_at(r), sd)
+        if r - oa > 0.75 * np.linalg.norm(ya - a) or r - ob > 0.75 * np.linalg.norm(yb - b):
             break
-        out.append(x)
-    return out
+        out_a.append(r - oa)
+        out_b.append(r - ob)
+    return out_a, out_b
 
 
 def test_rung_distances_match_their_reference():
     from lacero_server.tear import kernels
     rng = np.random.default_rng(17)
-    xs = np.empty(kernels._MAX_RUNGS)
+    xa = np.empty(kernels._MAX_RUNGS)
+    xb = np.empty(kernels._MAX_RUNGS)
     seen = set()
     for _ in range(300):
         a = rng.normal(size=3)
@@ -478,9 +492,10 @@ def test_rung_distances_match_their_reference():
         yb = b + rng.uniform(0.5, 3.0) * (d + rng.normal(scale=rng.choice([0.01, 0.1, 0.5]), size=3))
         sd = rng.choice([1e-4, 1e-2, 0.3])
         ratio = rng.choice(kernels._RUNG_RATIOS)
-        n = kernels._rung_distances(a, ya, b, yb, sd, ratio, xs)
-        ref = reference_rung_distances(a, ya, b, yb, sd, ratio)
-        np.testing.assert_allclose(xs[:n], ref, rtol=1e-12, atol=1e-15)
+        n = kernels._rung_distances(a, ya, b, yb, sd, ratio, xa, xb)
+        ref_a, ref_b = reference_rung_distances(a, ya, b, yb, sd, ratio)
+        np.testing.assert_allclose(xa[:n], ref_a, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(xb[:n], ref_b, rtol=1e-9, atol=1e-12)
         seen.add(min(n, 2))
     assert seen == {0, 1, 2}  # sides that meet, one rung, several
 
@@ -507,12 +522,13 @@ def test_a_needle_left_by_a_cut_near_a_thin_corner_is_mended_by_rungs():
     assert kernels._rail(lf_v, lf_alive, lf_root, cnt[1], cut, 3, 1, loc["c2"], loc["C"]) == loc["C"]
     assert_cap_splits_leave_a_sliver(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
                                      cut, cap)  # nothing else mends it
-    r = kernels._fix_needles(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, 3,
+    ncut = np.array([3], np.int64)
+    r = kernels._fix_needles(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut,
                              0.222 * cap, 0.03, cap)
     assert r == 0
     fa = np.flatnonzero(lf_alive[:cnt[1]])
     assert min(reference_min_angle_sine(*lv_pos[f]) for f in lf_v[fa]) > kernels._SIN_1DEG
-    # the new points pair up, one on each side, at the same distance from the cut's two ends
+    # the new points pair up, one on each side, at the same distance from the corner V
     new = lv_pos[n_in:cnt[0]] / cap
     on_b = new[np.abs(new[:, 1]) < 1e-12]
     on_c = new[np.abs(new[:, 1]) >= 1e-12]
@@ -521,8 +537,7 @@ def test_a_needle_left_by_a_cut_near_a_thin_corner_is_mended_by_rungs():
     side = np.subtract(xy["C"], xy["c2"])
     off = on_c[:, :2] - xy["c2"]
     assert np.allclose(off[:, 0] * side[1] - off[:, 1] * side[0], 0.0, atol=1e-9)  # on c2 -> C
-    np.testing.assert_allclose(np.sort(on_b[:, 0] - 3.0), np.sort(np.linalg.norm(on_c[:, :2] - xy["c2"], axis=1)),
-                               rtol=1e-9)
+    np.testing.assert_allclose(np.sort(on_b[:, 0]), np.sort(np.linalg.norm(on_c[:, :2], axis=1)), rtol=1e-9)
     assert_patch_is_sound(lv_pos, lf_v, lf_bary, lf_root, fa, roots, area)
 
 

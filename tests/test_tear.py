@@ -233,8 +233,8 @@ def test_random_strokes_keep_every_invariant():
         # A cut that ends or crosses within a few snap caps of the long edge of a thin face (one an earlier step
         # made, whose corners are fixed for this one) leaves pieces no Steiner point inside that face mends: the
         # long edge is split then (see kernels.py, "caps"). Before that, 1 on the sphere and 3 on the creased
-        # box remained (before Steiner points: 1, 12, 2 with the thin plate). Other seeds still leave a few: see
-        # test_random_strokes_over_many_seeds_leave_no_new_slivers.
+        # box remained (before Steiner points: 1, 12, 2 with the thin plate). More seeds:
+        # test_random_strokes_over_many_seeds_keep_every_invariant.
         assert_valid(mesh, pos, faces)
         assert_original_vertices_unmoved(mesh, pos)
         assert engine.defects == 0
@@ -245,31 +245,21 @@ def new_slivers(mesh, pos, faces) -> int:
 
 
 @pytest.mark.parametrize("width", [0.0, 0.002])
-def test_random_strokes_over_many_seeds_keep_every_other_invariant(width):
+def test_random_strokes_over_many_seeds_keep_every_invariant(width):
+    """Six random strokes on each generated mesh, over eight seeds. No new face under 1 degree either: before
+    rungs, apexes and the 3-degree cap splits of destructive steps, the seeds left 8 on the sphere, 19 on the
+    creased box and 4 on the thin plate at width 0.002 (1, 1, 2 at width 0). All are listed when one is back."""
+    left = {}
     for seed in range(100, 108):
         rng = np.random.default_rng(seed)
-        for mesh_fn in RANDOM_MESHES.values():
+        for name, mesh_fn in RANDOM_MESHES.items():
             mesh, engine, pos, faces = random_strokes(mesh_fn, rng, width)
-            assert_valid(mesh, pos, faces, new_slivers=len(faces))  # slivers: the strict xfail test below
+            assert_valid(mesh, pos, faces, new_slivers=len(faces))  # every sliver is listed below
             if width == 0.0:
                 assert_original_vertices_unmoved(mesh, pos)
             assert engine.defects == 0
-
-
-@pytest.mark.xfail(strict=True, reason="known gap: over other seeds, 0-1 new faces under 1 degree remain per mesh "
-                   "after six random strokes; summed over seeds 100-107 at width 0: sphere 0, creased box 0, thin "
-                   "plate 2 (were 1, 1, 2 before rungs): cuts through caps of 1-2 degrees that earlier steps made; "
-                   "at width 0.002: 1, 0, 3 (were 8, 19, 4 before rungs, apexes and the 3-degree cap splits of "
-                   "destructive steps): a thin corner of a root with a vertex the cut left on one of its sides")
-def test_random_strokes_over_many_seeds_leave_no_new_slivers():
-    left = {}
-    for width in (0.0, 0.002):
-        for seed in range(100, 108):
-            rng = np.random.default_rng(seed)
-            for name, mesh_fn in RANDOM_MESHES.items():
-                mesh, _, pos, faces = random_strokes(mesh_fn, rng, width)
-                if (n := new_slivers(mesh, pos, faces)) > 0:
-                    left[(name, width, seed)] = n
+            if (n := new_slivers(mesh, pos, faces)) > 0:
+                left[(name, seed)] = n
     assert not left, f"new faces under 1 degree: {left}"
 
 
@@ -383,7 +373,7 @@ def test_destructive_curved_tear_with_the_tip_inside_the_tissue_clips_the_notch_
     w, z_tip = 0.002, -0.006
     path = [(x, 0.004 * math.sin(150.0 * (x - 0.036))) for x in np.arange(0.036, 0.0701, 0.002)]
     mesh, engine, _ = tear(pos, faces, vertical_stroke(path, z_tip, 0.02), width=w)
-    p, f = assert_valid(mesh, pos, faces, new_slivers=1)  # one face under 1 degree: see the strict xfail above
+    p, f = assert_valid(mesh, pos, faces)
     tol = engine.tol.snap_cap
     poly = np.array(path)
     cen = p[f].mean(axis=1)

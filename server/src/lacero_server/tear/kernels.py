@@ -23,7 +23,7 @@ Uncut diagonals inside one input face are then flipped where that widens the sma
 triangulation of the vertices there avoids a thin face, a Steiner point inside that face is fanned to the
 polygon of faces around it (see "Steiner points" below), or one on its long edge splits both faces there (see
 "caps" below), or a point the step made just beyond a snap from a long edge is moved onto it ("apexes"), or
-points on both sides of a strip cut from a thin face join them across ("needles").
+points on both sides of a strip left of a thin face are joined across ("needles").
 
 Width 0 then splits every vertex on a cut edge into one copy per fan of faces that the cut separates:
 interior points of the tear get one vertex per side, its end points stay single (a slit closed at its
@@ -1800,15 +1800,18 @@ def _fix_apexes(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_ch
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Needles: a face under 1 degree whose shortest edge is cut.
+# Needles: a face under 1 degree in a strip that widens away from its shortest edge.
 #
 # A face that an earlier step left thin (a cap of 2 to 6 degrees, say) and that this step cuts near one of its
 # thin corners keeps a strip: its two sides run on from the cut's two crossings, a fraction of a snap cap
 # apart, and part at the corner's few degrees. Every triangulation of the strip's own corners has a needle
 # whose tip, far from the cut, sees the short cut edge under 1 degree, and no flip, cap split or Steiner point
-# inside that face mends it. Rungs do: points on both sides of the strip at growing distances from the cut
-# (each gap a few times the strip's width there), joined across by flips. The sides are the root's edges, so
-# the faces beyond them are split at the same points, and they too must come out no thinner.
+# inside that face mends it. Rungs do: points on both sides of the strip at growing distances from the corner
+# where the sides meet (each gap a few times the strip's width there), joined across by flips. The sides are
+# the root's edges, so the faces beyond them are split at the same points, and they too must come out no
+# thinner. The same holds where the cut ends on one side of a thin corner, a little way from it (the strip's
+# narrow end is then the piece of that side between the corner and the cut), and where a side is the cut
+# itself: it is split too, and stays cut piece by piece.
 
 _RUNG_RATIOS = np.array([24.0, 12.0, 6.0])  # rung gaps, in strip widths: the fewest rungs first
 _MAX_RUNGS = 8
@@ -1818,14 +1821,14 @@ _MAX_NEEDLES = 4  # most needles one step tries to mend
 @njit(cache=True, nogil=True)
 def _rail(lf_v, lf_alive, lf_root, nlf, cut, ncut, f, a, x):
     """The side of the strip from vertex a: walk around a from face f's edge a -> x across uncut edges into
-    faces of f's root, to the first edge a -> y with a face of another root beyond it. Returns y, or -1 when
-    that edge is cut, has no face beyond it in the local mesh (a split would leave a T-junction) or the walk
-    goes on too long."""
+    faces of f's root, to the first edge a -> y that is cut or has a face of another root beyond it. Returns
+    y, or -1 when an uncut edge has no face beyond it in the local mesh (a split would leave a T-junction) or
+    the walk goes on too long."""
     cur = f
     y = x
     for _ in range(6):
         if _is_cut(cut, ncut, a, y):
-            return -1
+            return y
         g = -1
         for h in range(nlf):
             if h != cur and lf_alive[h] and _face_edge_slot(lf_v, h, a, y) >= 0:
@@ -1852,11 +1855,16 @@ def _has_new(lf_v, h, n0):
 
 @njit(cache=True, nogil=True)
 def _split_rail(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, u, w, xs, nx, on,
-                non, rf, nrf):
+                non, rf, nrf, cut, ncut_box):
     """Split edge u -> w at distances ``xs[:nx]`` from u, one point after the other. ``on[:non]`` are the faces
     on the edge, in increasing order (scratch: it ends holding those on the last piece); the faces made are
-    appended to ``rf[:nrf]``. Returns the new count of ``rf``, or a negative status on a full buffer."""
+    appended to ``rf[:nrf]``. A cut edge stays cut piece by piece (``cut[:ncut_box[0]]``). Returns the new
+    count of ``rf``, or a negative status on a full buffer."""
     elen = _dist(lv_pos[u], lv_pos[w])
+    kc = -1
+    for k in range(ncut_box[0]):
+        if (cut[k, 0] == u and cut[k, 1] == w) or (cut[k, 0] == w and cut[k, 1] == u):
+            kc = k
     done = 0.0
     for k in range(nx):
         n1 = cnt[1]
@@ -1866,6 +1874,12 @@ def _split_rail(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_ch
             return FULL_FACES
         if xv == -2:
             return FULL_VERTICES
+        if kc >= 0:
+            cut[kc, 0] = u
+            cut[kc, 1] = xv
+            if not _add_cut(cut, ncut_box, xv, w, cut[kc, 2]):
+                return FULL_CUTS
+            kc = ncut_box[0] - 1
         # the rest of the edge, xv -> w, is on one of each split face's two halves
         m = 0
         for j in range(non):
@@ -1885,10 +1899,11 @@ def _split_rail(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_ch
 
 
 @njit(cache=True, nogil=True)
-def _try_rungs(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut,
-               a, ya, b, yb, xs, nx, rf, nrf, before):
-    """Split the strip's sides a -> ya and b -> yb at distances ``xs[:nx]`` from a and from b, then flip the
-    edges opposite the new vertices where that raises the smallest angle (within one root, as _try_cap does).
+def _try_rungs(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut_box,
+               a, ya, b, yb, xa, xb, nx, rf, nrf, before):
+    """Split the strip's sides a -> ya and b -> yb at distances ``xa[:nx]`` from a and ``xb[:nx]`` from b, then
+    flip the edges opposite the new vertices where that raises the smallest angle (within one root, as _try_cap
+    does; a cut side stays cut, ``cut[:ncut_box[0]]``).
     ``rf[:nrf]`` are the alive faces of the roots on either side of the two sides, in increasing order, and
     ``before`` the score of those on the sides; every face the try changes or makes is among them, or is
     appended. Returns what _try_cap returns, for the faces at the new vertices."""
@@ -1902,8 +1917,8 @@ def _try_rungs(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_cha
             if _face_edge_slot(lf_v, rf[j], u, w) >= 0:
                 on[non] = rf[j]
                 non += 1
-        nrf = _split_rail(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, u, w, xs,
-                          nx, on, non, rf, nrf)
+        nrf = _split_rail(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, u, w,
+                          xa if side == 0 else xb, nx, on, non, rf, nrf, cut, ncut_box)
         if nrf < 0:
             return 0, float(nrf), False
     for _ in range(8):
@@ -1918,7 +1933,7 @@ def _try_rungs(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_cha
                     continue
                 p = lf_v[h, (i + 1) % 3]
                 q = lf_v[h, (i + 2) % 3]
-                if _is_cut(cut, ncut, p, q):
+                if _is_cut(cut, ncut_box[0], p, q):
                     continue
                 g = -1
                 jg = -1
@@ -1953,40 +1968,61 @@ def _try_rungs(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_cha
 
 
 @njit(cache=True, nogil=True)
-def _rung_distances(pa, pya, pb, pyb, sd, ratio, xs):
-    """Where to put the rungs along sides a -> ya and b -> yb of a strip whose cut end ab is its narrowest:
-    each gap ``ratio`` times the strip's width where it starts, and at least sd, up to 3/4 of the shorter
-    side. Returns how many (0 when the sides do not part)."""
+def _rung_distances(pa, pya, pb, pyb, sd, ratio, xa, xb):
+    """Where to put the rungs along sides a -> ya and b -> yb of a strip that widens away from ab: at distances
+    r from the corner where the sides' lines meet (the nearest points of the two lines), each gap ``ratio``
+    times the strip's width there (r times the sine of the angle between the sides) and at least sd, up to 3/4
+    of either side; about parallel sides are a strip as wide as ab. ``xa`` and ``xb`` get the distances from a
+    and from b. Returns how many (0 when the sides do not part)."""
     la = _dist(pa, pya)
     lb = _dist(pb, pyb)
-    lim = 0.75 * min(la, lb)
-    s = _dist(pa, pb)
-    # how fast the strip widens: the ends' distance at a common distance along both sides
-    pax = np.empty(3)
-    pbx = np.empty(3)
+    da = np.empty(3)
+    db = np.empty(3)
+    w = np.empty(3)
     for k in range(3):
-        pax[k] = pa[k] + lim * (pya[k] - pa[k]) / la
-        pbx[k] = pb[k] + lim * (pyb[k] - pb[k]) / lb
-    grow = (_dist(pax, pbx) - s) / lim
-    if grow <= 0.0:
+        da[k] = (pya[k] - pa[k]) / la
+        db[k] = (pyb[k] - pb[k]) / lb
+        w[k] = pa[k] - pb[k]
+    c = _dot(da, db)
+    if c <= 0.0:
         return 0
+    den = 1.0 - c * c
+    if den < 1e-6:
+        oa = 0.0
+        ob = 0.0
+        sin = 0.0
+        width = _dist(pa, pb)
+    else:
+        d = _dot(da, w)
+        e = _dot(db, w)
+        oa = -(c * e - d) / den  # how far behind a and b the corner is, along their sides
+        ob = -(e - c * d) / den
+        if oa < -1e-9 * la or ob < -1e-9 * lb:
+            return 0  # the sides meet ahead: the strip narrows
+        oa = max(oa, 0.0)
+        ob = max(ob, 0.0)
+        sin = np.sqrt(den)
+        width = 0.0
+    r = max(oa, ob)
     n = 0
-    x = 0.0
-    while n < xs.shape[0]:
-        x += max(ratio * (s + grow * x), sd)
-        if x > lim:
+    while n < xa.shape[0]:
+        r += max(ratio * max(r * sin, width), sd)
+        if r - oa > 0.75 * la or r - ob > 0.75 * lb:
             break
-        xs[n] = x
+        xa[n] = r - oa
+        xb[n] = r - ob
         n += 1
     return n
 
 
 @njit(cache=True, nogil=True)
-def _fix_needles(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut,
+def _fix_needles(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut_box,
                  snap_base, snap_rel, snap_cap):
-    """Mend changed faces under 1 degree whose shortest edge is cut with rungs (see above), where a try leaves
-    fewer faces under 1 degree. Returns 0, or a negative status on a full buffer."""
-    xs = np.empty(_MAX_RUNGS)
+    """Mend changed faces under 1 degree with rungs (see above) across the strip from their shortest edge,
+    where a try leaves fewer faces under 1 degree. A cut side stays cut: ``cut[:ncut_box[0]]`` is kept up to
+    date. Returns 0, or a negative status on a full buffer."""
+    xa = np.empty(_MAX_RUNGS)
+    xb = np.empty(_MAX_RUNGS)
     tries = 0
     f = 0
     while f < cnt[1] and tries < _MAX_NEEDLES:
@@ -2008,9 +2044,8 @@ def _fix_needles(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_c
         a = lf_v[ff, i0]
         b = lf_v[ff, (i0 + 1) % 3]
         tip = lf_v[ff, (i0 + 2) % 3]
-        if not _is_cut(cut, ncut, a, b):
-            continue
         n1 = cnt[1]
+        ncut = ncut_box[0]
         ya = _rail(lf_v, lf_alive, lf_root, n1, cut, ncut, ff, a, tip)
         yb = _rail(lf_v, lf_alive, lf_root, n1, cut, ncut, ff, b, tip)
         if ya < 0 or yb < 0 or ya == yb or ya == b or yb == a:
@@ -2045,17 +2080,18 @@ def _fix_needles(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_c
         sv_bary = np.empty((nrf0, 3, 3))
         for j in range(nrf0):
             _save_face(lf_v, lf_bary, lf_changed, rf[j], sv, sv_bary, j)
+        sv_cut = cut[:ncut].copy()
         sd = _snap_dist(min(_dist(lv_pos[a], lv_pos[ya]), _dist(lv_pos[b], lv_pos[yb])), snap_base, snap_rel,
                         snap_cap)
         best_d = 0
         best_q = -1.0
         best_r = -1
         for r in range(_RUNG_RATIOS.shape[0]):
-            nx = _rung_distances(lv_pos[a], lv_pos[ya], lv_pos[b], lv_pos[yb], sd, _RUNG_RATIOS[r], xs)
+            nx = _rung_distances(lv_pos[a], lv_pos[ya], lv_pos[b], lv_pos[yb], sd, _RUNG_RATIOS[r], xa, xb)
             if nx == 0:
                 continue
             dk, qk, clean = _try_rungs(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed,
-                                       cnt, cut, ncut, a, ya, b, yb, xs, nx, rf, nrf0, before)
+                                       cnt, cut, ncut_box, a, ya, b, yb, xa, xb, nx, rf, nrf0, before)
             if qk < 0.0:
                 return int(qk)
             if dk < best_d or (dk == best_d and best_r >= 0 and qk > best_q):
@@ -2063,12 +2099,16 @@ def _fix_needles(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_c
                 best_q = qk
                 best_r = r
             _undo(lf_v, lf_alive, lf_bary, lf_changed, cnt, sv, sv_bary, nrf0, n0, n1)
+            cut[:ncut] = sv_cut
+            ncut_box[0] = ncut
             if clean and dk < 0:
                 break  # no thin face at the new vertices: nothing later can do better
         if best_r >= 0:
-            nx = _rung_distances(lv_pos[a], lv_pos[ya], lv_pos[b], lv_pos[yb], sd, _RUNG_RATIOS[best_r], xs)
-            _try_rungs(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut,
-                       a, ya, b, yb, xs, nx, rf, nrf0, before)
+            nx = _rung_distances(lv_pos[a], lv_pos[ya], lv_pos[b], lv_pos[yb], sd, _RUNG_RATIOS[best_r], xa, xb)
+            r = _try_rungs(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut,
+                           ncut_box, a, ya, b, yb, xa, xb, nx, rf, nrf0, before)[1]
+            if r < 0.0:
+                return int(r)
     return 0
 
 
@@ -2374,7 +2414,7 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
             counts[STATUS] = r
             return
         r = _fix_needles(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut,
-                         ncut_box[0], snap_base, snap_rel, snap_cap)
+                         ncut_box, snap_base, snap_rel, snap_cap)
         if r < 0:
             counts[STATUS] = r
             return
@@ -2418,7 +2458,7 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
             counts[STATUS] = r
             return
         r = _fix_needles(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut,
-                         ncut_box[0], snap_base, snap_rel, snap_cap)
+                         ncut_box, snap_base, snap_rel, snap_cap)
         if r < 0:
             counts[STATUS] = r
             return
