@@ -287,6 +287,32 @@ def centroids_inside_gaps(mesh, results, width, margin) -> int:
     return len(bad)
 
 
+def test_a_gap_whose_sides_are_the_tissues_surfaces_removes_them_whole():
+    """A 2 mm gap cut along the middle of the 2 mm thin plate, the blade lying flat: the slab's two sides are
+    the plate's top and bottom. The faces there lie in the box's sides, so their centroids are on its boundary:
+    judged by the centroid alone, rounding kept some and dropped others, leaving faces afloat in the hole (up
+    to 304 after six random strokes). All of them go, and the hole's rim is the box's tip, end and cap sides."""
+    pos, faces = thin_sheet()
+    samples = [BladeSample(np.array([x, -0.015, -0.001]), np.array([x, 0.015, -0.001]), True)
+               for x, _ in line((-0.02, 0.0), (0.02, 0.0), 0.002)]
+    mesh, engine, _ = tear(pos, faces, samples, width=0.002)
+    p, f = assert_valid(mesh, pos, faces)
+    assert engine.defects == 0
+    tol = engine.tol.snap_cap
+    cen = p[f].mean(axis=1)
+    inside = (np.abs(cen[:, 0]) < 0.02 - tol) & (np.abs(cen[:, 1]) < 0.015 - tol)
+    assert not inside.any(), f"{inside.sum()} faces left in the hole"
+    uniq, count = edge_counts(f)
+    single = {tuple(e) for e in uniq[count == 1]}
+    afloat = [k for k, t in enumerate(f) if all(tuple(sorted((t[i], t[(i + 1) % 3]))) in single for i in range(3))]
+    assert not afloat, f"{len(afloat)} faces afloat"
+    # the hole goes through: 4 cm x 3 cm gone from each of the two surfaces
+    area = 0.5 * np.linalg.norm(np.cross(p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]]), axis=1)
+    n_z = np.cross(p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]])[:, 2]
+    flat = np.abs(n_z) > 0.999 * 2 * area
+    assert area[flat].sum() == pytest.approx(2 * (0.1 * 0.06 - 0.04 * 0.03), rel=1e-9)
+
+
 def test_random_destructive_strokes_leave_no_face_inside_a_gap():
     # A snap moves a point by at most a snap cap, so a face's centroid may sit inside the gap by a third of that;
     # one snap cap deep is inside for sure.

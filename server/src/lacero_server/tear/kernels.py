@@ -2293,6 +2293,44 @@ def _face_plane_range(vertex_pos, face_vert, f, plane):
 
 
 @njit(cache=True, nogil=True)
+def _box_violation(lv_pos, lf_v, f, x, cons, ncons, tol):
+    """_region_violation of x, the centroid of face f, leaving out the half-spaces whose plane all three of f's
+    corners lie within ``tol`` of."""
+    worst = -1e300
+    for j in range(ncons):
+        v = cons[j, 0] * x[0] + cons[j, 1] * x[1] + cons[j, 2] * x[2] - cons[j, 3]
+        if v <= worst:
+            continue
+        on = True
+        for i in range(3):
+            c = lf_v[f, i]
+            if abs(cons[j, 0] * lv_pos[c, 0] + cons[j, 1] * lv_pos[c, 1] + cons[j, 2] * lv_pos[c, 2] - cons[j, 3]) \
+                    >= tol:
+                on = False
+                break
+        if not on:
+            worst = v
+    return worst
+
+
+@njit(cache=True, nogil=True)
+def _on_slab_side(lv_pos, lf_v, f, box, tol):
+    """Whether all three corners of face f lie within ``tol`` of the same side of the slab ``box`` (n, d, half
+    width)."""
+    side = 0.0
+    for i in range(3):
+        v = lf_v[f, i]
+        sv = box[0] * lv_pos[v, 0] + box[1] * lv_pos[v, 1] + box[2] * lv_pos[v, 2] - box[3]
+        if abs(abs(sv) - box[4]) >= tol:
+            return False
+        if i == 0:
+            side = sv
+        elif sv * side < 0.0:
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
 def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons, nbox_cons, nboxes,
               snap_base, snap_rel, snap_cap, snap_plane, vmap,
               out_vpos, out_fvert, out_froot, out_fbary, out_removed, out_lip_v, out_lip_dir, counts):
@@ -2432,8 +2470,15 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
                 cen[k] = (lv_pos[lf_v[f, 0], k] + lv_pos[lf_v[f, 1], k] + lv_pos[lf_v[f, 2], k]) / 3.0
             for b in range(nboxes):
                 sb = boxes[b, 0] * cen[0] + boxes[b, 1] * cen[1] + boxes[b, 2] * cen[2] - boxes[b, 3]
+                # a face lying in one of the box's faces (the tissue's surface there, within the plane snap) is
+                # inside: by the centroid alone, rounding would keep some such faces and drop their neighbours,
+                # leaving them afloat
+                lim = boxes[b, 4]
+                if _on_slab_side(lv_pos, lf_v, f, boxes[b], snap_plane):
+                    lim += snap_plane
                 # a centroid exactly on the shared cap of two boxes belongs to both (nothing rounds it out)
-                if abs(sb) < boxes[b, 4] and _region_violation(cen, box_cons[b], nbox_cons[b]) < 1e-3 * snap_base:
+                if abs(sb) < lim and _box_violation(lv_pos, lf_v, f, cen, box_cons[b], nbox_cons[b], snap_plane) \
+                        < 1e-3 * snap_base:
                     lf_alive[f] = False
                     lf_changed[f] = True
                     break
