@@ -1699,8 +1699,6 @@ def _fix_apexes(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_ch
     """Move the new widest corner of changed faces under 1 degree onto the opposite edge (see above), where it
     is nearer than ``snap_cap`` and that leaves fewer faces under 1 degree. Returns 0, or a negative status on
     a full buffer."""
-    inc = np.empty(cnt[1], np.int64)
-    nrm = np.empty((cnt[1], 3))
     tries = 0
     f = 0
     while f < cnt[1] and tries < _MAX_APEXES:
@@ -1721,6 +1719,9 @@ def _fix_apexes(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_ch
         if h >= snap_cap or t * elen <= h or (1.0 - t) * elen <= h:
             continue  # too far, or nearer an end: the cap is a needle there
         nlf = cnt[1]
+        # (allocated here, not per step: most steps have no such face)
+        inc = np.empty(nlf, np.int64)
+        nrm = np.empty((nlf, 3))
         m = 0
         same = True
         for g in range(nlf):
@@ -2021,8 +2022,6 @@ def _fix_needles(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_c
     """Mend changed faces under 1 degree with rungs (see above) across the strip from their shortest edge,
     where a try leaves fewer faces under 1 degree. A cut side stays cut: ``cut[:ncut_box[0]]`` is kept up to
     date. Returns 0, or a negative status on a full buffer."""
-    xa = np.empty(_MAX_RUNGS)
-    xb = np.empty(_MAX_RUNGS)
     tries = 0
     f = 0
     while f < cnt[1] and tries < _MAX_NEEDLES:
@@ -2052,6 +2051,8 @@ def _fix_needles(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_c
             continue
         tries += 1
         n0 = cnt[0]
+        xa = np.empty(_MAX_RUNGS)  # (here, not per step: most steps have no needle)
+        xb = np.empty(_MAX_RUNGS)
         # the faces of the roots on either side of the strip's two sides (a try changes no other face), their
         # saved state, and the score of those on the sides: the same for every try
         roots = np.full(4, -1, np.int64)
@@ -2314,6 +2315,28 @@ def _box_violation(lv_pos, lf_v, f, x, cons, ncons, tol):
 
 
 @njit(cache=True, nogil=True)
+def _mend(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
+          cut, ncut_box, snap_base, snap_rel, snap_cap, snap_plane, sin_steiner, cap_planes):
+    """The quality passes after the cut, in order: Steiner points for faces under ``sin_steiner``, cap splits
+    under 3 degrees (their points kept from ``cap_planes``), apexes, rungs. Returns 0, or a negative status on
+    a full buffer."""
+    r = _fix_slivers(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
+                     lf_changed, cnt, cut, ncut_box[0], sin_steiner)
+    if r < 0:
+        return r
+    r = _fix_caps(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut_box[0],
+                  snap_base, snap_rel, snap_cap, _SIN_FIX, cap_planes, 2.0 * snap_plane, snap_plane)
+    if r < 0:
+        return r
+    r = _fix_apexes(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut_box[0],
+                    snap_cap)
+    if r < 0:
+        return r
+    return _fix_needles(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut_box,
+                        snap_base, snap_rel, snap_cap)
+
+
+@njit(cache=True, nogil=True)
 def _on_slab_side(lv_pos, lf_v, f, box, tol):
     """Whether all three corners of face f lie within ``tol`` of the same side of the slab ``box`` (n, d, half
     width)."""
@@ -2435,24 +2458,8 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
     nlip_box = np.zeros(1, np.int64)
     if nboxes == 0:
         # Steiner points before the split: the cavities then see one vertex per cut vertex
-        r = _fix_slivers(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
-                         lf_changed, cnt, cut, ncut_box[0], _SIN_FIX)
-        if r < 0:
-            counts[STATUS] = r
-            return
-        r = _fix_caps(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut,
-                      ncut_box[0], snap_base, snap_rel, snap_cap, _SIN_FIX, planes, 2.0 * snap_plane,
-                      snap_plane)
-        if r < 0:
-            counts[STATUS] = r
-            return
-        r = _fix_apexes(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut,
-                        ncut_box[0], snap_cap)
-        if r < 0:
-            counts[STATUS] = r
-            return
-        r = _fix_needles(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut,
-                         ncut_box, snap_base, snap_rel, snap_cap)
+        r = _mend(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
+                  lf_changed, cnt, cut, ncut_box, snap_base, snap_rel, snap_cap, snap_plane, _SIN_FIX, planes)
         if r < 0:
             counts[STATUS] = r
             return
@@ -2474,7 +2481,7 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
                 # inside: by the centroid alone, rounding would keep some such faces and drop their neighbours,
                 # leaving them afloat
                 lim = boxes[b, 4]
-                if _on_slab_side(lv_pos, lf_v, f, boxes[b], snap_plane):
+                if abs(sb) >= lim and _on_slab_side(lv_pos, lf_v, f, boxes[b], snap_plane):
                     lim += snap_plane
                 # a centroid exactly on the shared cap of two boxes belongs to both (nothing rounds it out)
                 if abs(sb) < lim and _box_violation(lv_pos, lf_v, f, cen, box_cons[b], nbox_cons[b], snap_plane) \
@@ -2482,28 +2489,14 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
                     lf_alive[f] = False
                     lf_changed[f] = True
                     break
-        # Steiner points after the removal: cavities are made of faces that stay
-        r = _fix_slivers(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
-                         lf_changed, cnt, cut, ncut_box[0], _SIN_1DEG)
-        if r < 0:
-            counts[STATUS] = r
-            return
-        # Caps under 3 degrees too: a face the step leaves at a few degrees beside the gap is cut by the next
-        # box's sides or cap into a needle that only rungs can mend, and not always. Points there keep away
-        # from the slab's two sides, which the next step cuts along.
-        r = _fix_caps(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut,
-                      ncut_box[0], snap_base, snap_rel, snap_cap, _SIN_FIX, planes[:2], 2.0 * snap_plane,
-                      snap_plane)
-        if r < 0:
-            counts[STATUS] = r
-            return
-        r = _fix_apexes(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut,
-                        ncut_box[0], snap_cap)
-        if r < 0:
-            counts[STATUS] = r
-            return
-        r = _fix_needles(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut,
-                         ncut_box, snap_base, snap_rel, snap_cap)
+        # Steiner points after the removal (cavities are made of faces that stay), and only under 1 degree:
+        # points beside the gap lie next to the planes the next step cuts along. Caps under 3 degrees are split
+        # too: a face the step leaves at a few degrees beside the gap is cut by the next box's sides or cap
+        # into a needle that only rungs can mend, and not always. Cap points keep away from the slab's two
+        # sides, which the next step cuts along.
+        r = _mend(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
+                  lf_changed, cnt, cut, ncut_box, snap_base, snap_rel, snap_cap, snap_plane, _SIN_1DEG,
+                  planes[:2])
         if r < 0:
             counts[STATUS] = r
             return
