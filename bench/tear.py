@@ -5,7 +5,8 @@ What is timed is exactly what ``lacero_server.offline.tear_gesture`` times as ``
 ``engine.step(sample_to_blade(sample, blade_length))`` per pair of consecutive active samples, which includes
 the kernels, the reservation of slots and applying the change record to the mesh. Engine construction, mesh
 copies and file I/O are outside it. Kernels are compiled (or loaded from numba's cache) by ``warm_up()`` before
-anything is timed, and the script checks that no dispatcher gained a signature during the timed runs.
+anything is timed, and the script checks that no dispatcher gained a signature during the timed runs. Then,
+as the tear and serve commands do, ``freeze_loaded()`` takes what is loaded out of the collector's full passes.
 
 Cases (figures are compared as ratios within one run, since machines are noisy):
 
@@ -549,7 +550,7 @@ def main(argv=None) -> int:
     if not args.no_cold_start:
         res["cold_start"] = cold_start_case(isolated=not args.no_compile)
 
-    from lacero_server.tear.warmup import warm_up
+    from lacero_server.tear.warmup import freeze_loaded, warm_up
 
     res["in_process_warm_up_ms"] = round(warm_up(), 1)
     sig0 = common.dispatcher_signatures()
@@ -583,6 +584,7 @@ def main(argv=None) -> int:
     tear_gesture(slab_src.fresh(), demo_gesture(), SLAB_WIDTH)
     res["signatures_compiled_after_warm_up"] = common.dispatcher_signatures() - sig0
     sig1 = common.dispatcher_signatures()
+    freeze_loaded()  # as the tear and serve commands do before their first request
 
     # Every case is measured in rounds, one repetition of each per round, so that a change in the machine's
     # load during the run hits all of them alike and the ratios between them stay meaningful.

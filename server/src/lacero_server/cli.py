@@ -17,7 +17,6 @@ written.
 from __future__ import annotations
 
 import argparse
-import gc
 import json
 import logging
 import sys
@@ -87,7 +86,7 @@ def cmd_tear(args) -> int:
     from .mesh.io import MeshError, load_mesh, save_mesh, write_atomic
     from .offline import tear_gesture
     from .skin.glbio import load_skinned, save_skinned, skinned_document
-    from .tear.warmup import warm_up
+    from .tear.warmup import freeze_loaded, warm_up
 
     try:
         suffix = args.out.suffix.lower().lstrip(".")
@@ -110,6 +109,7 @@ def cmd_tear(args) -> int:
         print(f"lacero-server tear: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     cold = warm_up()
+    freeze_loaded()
     _, report = tear_gesture(loaded.mesh, gesture, args.width, args.open, cold_start_ms=cold)
     report["mesh"] = str(args.mesh)
     report["gesture"] = str(args.gesture)
@@ -176,7 +176,7 @@ def cmd_demo(args) -> int:
     from .mesh.io import save_mesh_arrays
     from .mesh.tissue import TissueMesh
     from .offline import tear_gesture
-    from .tear.warmup import warm_up
+    from .tear.warmup import freeze_loaded, warm_up
 
     args.out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -185,6 +185,7 @@ def cmd_demo(args) -> int:
     mesh = TissueMesh(pos, faces)
     gesture = demo_gesture()
     (args.out_dir / "demo_gesture.jsonl").write_text(dumps(gesture))
+    freeze_loaded()
     _, report = tear_gesture(mesh, gesture, args.width, cold_start_ms=cold)
     out = args.out_dir / "demo_torn.obj"
     save_mesh_arrays(mesh, out)
@@ -202,7 +203,7 @@ def cmd_serve(args) -> int:
     from lacero_protocol.zconf import config_entries
 
     from .service.server import Server, ServerConfig
-    from .tear.warmup import warm_up
+    from .tear.warmup import freeze_loaded, warm_up
 
     log = logging.getLogger("lacero.server")
     for flag in ("max_sessions", "max_vertices", "max_message_bytes"):
@@ -239,10 +240,7 @@ def cmd_serve(args) -> int:
                                                max_vertices=args.max_vertices, idle_timeout=args.idle_timeout,
                                                max_message_bytes=args.max_message_bytes,
                                                physics_rate=args.physics_rate))
-        # everything loaded so far lives as long as the server: keep it out of the collector's full passes,
-        # which would otherwise walk numba's and zenoh's objects in the middle of a tear
-        gc.collect()
-        gc.freeze()
+        freeze_loaded()  # numba's and zenoh's objects out of the collector's full passes
         listen = args.listen if args.listen is not None else args._listen_default
         log.info("ready: serving lacero/v1 sessions (mode %s, listening on %s; kernels loaded in %.0f ms, "
                  "up in %.2f s)", args.mode, ", ".join(listen) or "nothing", cold, time.perf_counter() - t0)

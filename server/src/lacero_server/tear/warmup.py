@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import time
 
 import numpy as np
@@ -80,3 +81,14 @@ def _warm_skinning(pos, faces) -> None:
         r = engine.step(BladeSample(tip, tip + np.array([0.0, 0.0, 0.01]), True))
         if not r.record.is_empty:
             skinned.after_tear(r.record, r.root_corners)
+
+
+def freeze_loaded() -> None:
+    """Collect once, then move every object alive into the collector's permanent generation.
+
+    What a process has loaded by the time it serves (numba's dispatchers, zenoh, the tissue) lives as long as
+    the process. A full collection walks all of it, about 20-30 ms on the bench machine, and one can fall in
+    the middle of a tear; it also evicts the kernels' code and data from the CPU caches. Call this once, after
+    :func:`warm_up` and after loading, right before the first real request."""
+    gc.collect()
+    gc.freeze()
