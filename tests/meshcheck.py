@@ -115,6 +115,13 @@ def sliver_count(pos, faces) -> int:
     return int((min_angles_deg(np.asarray(pos, float), np.asarray(faces)) < 1.0).sum())
 
 
+def isolated_face_count(faces) -> int:
+    """Faces that share no edge with another face (afloat on their own)."""
+    e = np.sort(np.asarray(faces)[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    _, inverse, count = np.unique(e, axis=0, return_inverse=True, return_counts=True)
+    return int((count[inverse.reshape(-1, 3)] == 1).all(axis=1).sum())
+
+
 def boundary_edge_count(faces):
     _, count = edge_counts(faces)
     return int((count == 1).sum())

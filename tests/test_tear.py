@@ -13,7 +13,7 @@ from lacero_server.mesh.tissue import TissueMesh
 from lacero_server.tear.engine import BladeSample, TearEngine
 from meshcheck import (assert_original_vertices_unmoved, assert_valid, boundary_edge_count, creased,
                        edge_counts, icosphere, line, live, shared_model, sheet, sliver_count, tear, thin_sheet,
-                       vertical_stroke)
+                       isolated_face_count, vertical_stroke)
 
 
 def curved_path(n=40, x0=-0.04, x1=0.04, amp=0.01):
@@ -248,8 +248,11 @@ def new_slivers(mesh, pos, faces) -> int:
 def test_random_strokes_over_many_seeds_keep_every_invariant(width):
     """Six random strokes on each generated mesh, over eight seeds. No new face under 1 degree either: before
     rungs, apexes and the 3-degree cap splits of destructive steps, the seeds left 8 on the sphere, 19 on the
-    creased box and 4 on the thin plate at width 0.002 (1, 1, 2 at width 0). All are listed when one is back."""
+    creased box and 4 on the thin plate at width 0.002 (1, 1, 2 at width 0). All are listed when one is back.
+    A gap leaves no face afloat in it: before shreds were removed with it, the thin plate kept one (seed 104).
+    At width 0 a face cut free on all three sides is a true fragment of the tissue, and stays."""
     left = {}
+    afloat = {}
     for seed in range(100, 108):
         rng = np.random.default_rng(seed)
         for name, mesh_fn in RANDOM_MESHES.items():
@@ -257,10 +260,13 @@ def test_random_strokes_over_many_seeds_keep_every_invariant(width):
             assert_valid(mesh, pos, faces, new_slivers=len(faces))  # every sliver is listed below
             if width == 0.0:
                 assert_original_vertices_unmoved(mesh, pos)
+            elif (n := isolated_face_count(live(mesh)[1]) - isolated_face_count(faces)) > 0:
+                afloat[(name, seed)] = n
             assert engine.defects == 0
             if (n := new_slivers(mesh, pos, faces)) > 0:
                 left[(name, seed)] = n
     assert not left, f"new faces under 1 degree: {left}"
+    assert not afloat, f"faces afloat in a gap: {afloat}"
 
 
 def centroids_inside_gaps(mesh, results, width, margin) -> int:

@@ -198,8 +198,8 @@ class TearEngine:
             if need > self._out_cap:
                 self._alloc_out(need)
             kernels.plan_step(m.vertex_pos, m.face_vert, cand, pieces.planes, pieces.cons, pieces.ncons,
-                              pieces.boxes, pieces.box_cons, pieces.nbox_cons, len(pieces.boxes),
-                              tol.snap_base, tol.snap_rel, tol.snap_cap, tol.plane, self._vmap,
+                              pieces.boxes, pieces.box_cons, pieces.nbox_cons, len(pieces.boxes), pieces.lo,
+                              pieces.hi, tol.snap_base, tol.snap_rel, tol.snap_cap, tol.plane, self._vmap,
                               self._out_vpos[:need], self._out_fvert[: 4 * need], self._out_froot[: 4 * need],
                               self._out_fbary[: 4 * need], self._out_removed[: 4 * need],
                               self._out_lip_v[: 2 * need], self._out_lip_dir[: 2 * need], self._counts)

@@ -2337,6 +2337,70 @@ def _mend(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root,
 
 
 @njit(cache=True, nogil=True)
+def _all_faces_local(lv_pos, lv_glob, v, boxes, nboxes, lo, hi, near):
+    """Whether every face at local vertex v is in the local mesh: v is new, or it lies in the query box and
+    within ``near`` of a box's slab, so that plan_step kept every face at it."""
+    if lv_glob[v] < 0:
+        return True
+    for k in range(3):
+        if lv_pos[v, k] < lo[k] or lv_pos[v, k] > hi[k]:
+            return False
+    for b in range(nboxes):
+        sv = boxes[b, 0] * lv_pos[v, 0] + boxes[b, 1] * lv_pos[v, 1] + boxes[b, 2] * lv_pos[v, 2] - boxes[b, 3]
+        if abs(sv) <= boxes[b, 4] + near:
+            return True
+    return False
+
+
+@njit(cache=True, nogil=True)
+def _remove_shreds(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, gone, ngone, boxes, nboxes, lo, hi, near):
+    """Remove every face the gap left with no neighbour. Where the tissue's surface lies within the plane snap
+    of a box side, a face beside the boundary can be judged outside the gap while its neighbours are judged
+    inside (now or by an earlier step); it would float in the hole. Such a shred goes with the gap.
+
+    A shred is an alive face with a face of ``gone[:ngone]`` (the faces this gap removed) across one of its
+    edges and no alive face across any: each of its other edges has a removed face across it, or none at all
+    where every face at the edge's ends is known to be local (:func:`_all_faces_local`). Only faces whose
+    three corners are corners of removed faces or ends of open edges are looked at."""
+    if ngone == 0:
+        return
+    nlf = cnt[1]
+    touched = np.zeros(cnt[0], np.bool_)
+    for r in range(ngone):
+        for i in range(3):
+            touched[lf_v[gone[r], i]] = True
+    for f in range(nlf):
+        if not lf_alive[f]:
+            continue
+        if not (touched[lf_v[f, 0]] or touched[lf_v[f, 1]] or touched[lf_v[f, 2]]):
+            continue
+        shred = True
+        lost = False
+        for j in range(3):
+            u = lf_v[f, j]
+            v = lf_v[f, (j + 1) % 3]
+            g, _ = _edge_partner(lf_v, lf_alive, nlf, u, v)
+            if g >= 0:
+                shred = False
+                break
+            across = False
+            if touched[u] and touched[v]:
+                for r in range(ngone):
+                    if _edge_corner(lf_v, gone[r], u, v) >= 0:
+                        across = True
+                        break
+            if across:
+                lost = True
+            elif not (_all_faces_local(lv_pos, lv_glob, u, boxes, nboxes, lo, hi, near)
+                      and _all_faces_local(lv_pos, lv_glob, v, boxes, nboxes, lo, hi, near)):
+                shred = False
+                break
+        if shred and lost:
+            lf_alive[f] = False
+            lf_changed[f] = True
+
+
+@njit(cache=True, nogil=True)
 def _on_slab_side(lv_pos, lf_v, f, box, tol):
     """Whether all three corners of face f lie within ``tol`` of the same side of the slab ``box`` (n, d, half
     width)."""
@@ -2354,7 +2418,7 @@ def _on_slab_side(lv_pos, lf_v, f, box, tol):
 
 
 @njit(cache=True, nogil=True)
-def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons, nbox_cons, nboxes,
+def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons, nbox_cons, nboxes, lo, hi,
               snap_base, snap_rel, snap_cap, snap_plane, vmap,
               out_vpos, out_fvert, out_froot, out_fbary, out_removed, out_lip_v, out_lip_dir, counts):
     """Plan one tear step on the candidate faces ``cand`` (alive face slots).
@@ -2367,6 +2431,8 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
         cons: float64 (P, K, 4) half-spaces bounding each piece; ncons: int64 (P,) how many are used.
         boxes: float64 (B, 5) slab of each removal box (n, d, half width); box_cons, nbox_cons: as cons.
         nboxes: number of removal boxes (0 for a width-0 tear, which splits vertices along the cut).
+        lo, hi: float64 (3,) the box the candidates were queried with: every alive face that meets it is in
+            ``cand``.
         vmap: int32 (V,) scratch, all -1 on entry and on return.
         out_*: output buffers, sized by the caller for this step (the local mesh is sized like them, so
             oversized buffers cost time). New vertices are referred to as -(k + 1) in ``out_fvert``.
@@ -2389,14 +2455,14 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
         hit = False
         if nboxes == 0:
             for p in range(planes.shape[0]):
-                lo, hi = _face_plane_range(vertex_pos, face_vert, f, planes[p])
-                if lo <= near and hi >= -near:
+                smin, smax = _face_plane_range(vertex_pos, face_vert, f, planes[p])
+                if smin <= near and smax >= -near:
                     hit = True
                     break
         else:
             for b in range(nboxes):
-                lo, hi = _face_plane_range(vertex_pos, face_vert, f, boxes[b])
-                if lo <= boxes[b, 4] + near and hi >= -boxes[b, 4] - near:
+                smin, smax = _face_plane_range(vertex_pos, face_vert, f, boxes[b])
+                if smin <= boxes[b, 4] + near and smax >= -boxes[b, 4] - near:
                     hit = True
                     break
         if hit:
@@ -2470,6 +2536,8 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
             return
     else:
         cen = np.empty(3)
+        gone = np.empty(cnt[1], np.int64)  # the faces the gap removes
+        ngone = 0
         for f in range(cnt[1]):
             if not lf_alive[f]:
                 continue
@@ -2488,7 +2556,10 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
                         < 1e-3 * snap_base:
                     lf_alive[f] = False
                     lf_changed[f] = True
+                    gone[ngone] = f
+                    ngone += 1
                     break
+        _remove_shreds(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, gone, ngone, boxes, nboxes, lo, hi, near)
         # Steiner points after the removal (cavities are made of faces that stay), and only under 1 degree:
         # points beside the gap lie next to the planes the next step cuts along. Caps under 3 degrees are split
         # too: a face the step leaves at a few degrees beside the gap is cut by the next box's sides or cap
