@@ -578,3 +578,43 @@ def test_a_new_point_just_beyond_a_snap_from_a_long_edge_is_moved_onto_it():
     assert kernels._fix_apexes(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, 2,
                                cap) == 0
     np.testing.assert_array_equal(lv_pos, before)
+
+
+def test_a_cap_whose_apex_cannot_move_is_flipped_across_the_root_edge():
+    """The cap (A, B, X) of the test above with X an existing vertex, which never moves: its long edge AB is the
+    edge between two roots, which no same-root pass may flip. It is flipped with the face across (A, N, B) of the
+    other root: (A, N, X) and (N, B, X), both of that root, every angle over 1 degree; X's coordinates in it are
+    those of X, just outside its edge AB."""
+    from lacero_server.tear import kernels
+    cap = 1e-3
+    xy = {"A": (0.0, 0.0), "B": (155.0, 0.0), "C": (124.0, 62.0), "P": (60.0, 30.0), "Q": (147.25, 15.5),
+          "X": (73.0, 0.96), "N": (77.0, -60.0)}
+    tris = [("ABX", 0), ("AXP", 0), ("XBQ", 0), ("XQC", 0), ("XCP", 0), ("ANB", 1)]
+    loc, roots, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt = planar_local_mesh(
+        xy, ["ABC", "ANB"], tris, cap)
+    cut = np.array([[loc["P"], loc["X"], 0], [loc["X"], loc["Q"], 0]], np.int64)
+    area = planar_area(roots[0]) + planar_area(roots[1])
+    vertex_pos = lv_pos.copy()  # the input mesh: its vertices are the local ones, its faces the two roots
+    face_vert = np.array([[loc[g] for g in r] for r in ("ABC", "ANB")], np.int64)
+    cand = np.array([0, 1], np.int64)
+    before = lv_pos.copy()
+    kernels._flip_caps_across(vertex_pos, face_vert, cand, lv_pos, lf_v, lf_alive, lf_root, lf_bary, lf_changed,
+                              cnt, cut, 2, cap)
+    np.testing.assert_array_equal(lv_pos, before)  # nothing moved
+    fa = np.flatnonzero(lf_alive[:cnt[1]])
+    assert cnt[1] == len(tris) == len(fa)  # a flip: no face made
+    faces = {tuple(np.roll(lf_v[f], -int(np.argmin(lf_v[f])))): lf_root[f] for f in fa}
+    assert faces[(loc["A"], loc["N"], loc["X"])] == 1 and faces[(loc["B"], loc["X"], loc["N"])] == 1
+    assert min(reference_min_angle_sine(*lv_pos[f]) for f in lf_v[fa]) > kernels._SIN_1DEG
+    assert lf_changed[fa].all()  # the face across is written too
+    # a manifold patch of the same area; X's coordinates in root 1 put it 0.96 / 60 of N's height outside AB
+    flipped = [f for f in fa if lf_root[f] == 1]
+    assert lf_bary[flipped].min() == pytest.approx(-0.96 / 60.0, rel=1e-9)
+    for f in flipped:
+        np.testing.assert_allclose(lf_bary[f] @ roots[1], lv_pos[lf_v[f]], atol=1e-15)
+    others = [f for f in fa if lf_root[f] == 0]
+    assert_patch_is_sound(lv_pos, lf_v, lf_bary, lf_root, np.array(others), roots, area - sum(
+        planar_area(lv_pos[lf_v[f]]) for f in flipped))
+    assert sum(planar_area(lv_pos[lf_v[f]]) for f in fa) == pytest.approx(area, rel=1e-12)
+    _, count = edge_counts(lf_v[fa])
+    assert count.max() <= 2

@@ -2332,8 +2332,75 @@ def _mend(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root,
                     snap_cap)
     if r < 0:
         return r
-    return _fix_needles(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut_box,
-                        snap_base, snap_rel, snap_cap)
+    r = _fix_needles(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut_box,
+                     snap_base, snap_rel, snap_cap)
+    if r < 0:
+        return r
+    _flip_caps_across(vertex_pos, face_vert, cand, lv_pos, lf_v, lf_alive, lf_root, lf_bary, lf_changed, cnt, cut,
+                      ncut_box[0], snap_cap)
+    return 0
+
+
+@njit(cache=True, nogil=True)
+def _flip_caps_across(vertex_pos, face_vert, cand, lv_pos, lf_v, lf_alive, lf_root, lf_bary, lf_changed, cnt, cut,
+                      ncut, snap_cap):
+    """The last resort for a cap: a changed face under 1 degree whose widest corner a lies close to the
+    opposite edge uv, where that edge is a root edge (so no pass above may flip it) and a cannot move (an
+    existing vertex, or one on another root edge). Flip uv with the face across it, of the other root, when
+    the quad is convex, a lies within ``snap_cap`` of that face's plane (the surface moves by no more than a
+    snap), and both new faces reach 1 degree. Both new faces belong to the other face's root; a's barycentric
+    coordinates there are those of its projection, within a snap of that root's edge."""
+    nlf = cnt[1]
+    ba = np.empty(3)
+    bu = np.empty(3)
+    bv = np.empty(3)
+    for f in range(nlf):
+        if not lf_alive[f] or not lf_changed[f]:
+            continue
+        if _sin_min_angle(lv_pos[lf_v[f, 0]], lv_pos[lf_v[f, 1]], lv_pos[lf_v[f, 2]]) >= _SIN_1DEG:
+            continue
+        i = _widest_corner(lv_pos, lf_v, f)
+        a = lf_v[f, i]
+        iu = (i + 1) % 3
+        u = lf_v[f, iu]
+        v = lf_v[f, (i + 2) % 3]
+        if _is_cut(cut, ncut, u, v):
+            continue
+        g, jg = _edge_partner(lf_v, lf_alive, nlf, u, v)
+        if g < 0 or lf_root[g] == lf_root[f]:
+            continue  # same root: _improve_angles flips there already
+        c = lf_v[g, (jg + 2) % 3]
+        if c == a or _has_edge(lf_v, lf_alive, nlf, a, c):
+            continue
+        pa, pu, pv, pc = lv_pos[a], lv_pos[u], lv_pos[v], lv_pos[c]
+        n = _cross(pv, pu, pc)  # g's normal
+        ln = np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+        if ln <= 0.0:
+            continue
+        if abs(n[0] * (pa[0] - pu[0]) + n[1] * (pa[1] - pu[1]) + n[2] * (pa[2] - pu[2])) > snap_cap * ln:
+            continue
+        if not _flip_improves(pu, pv, pa, pc):
+            continue
+        if _sin_min_angle(pu, pc, pa) < _SIN_OK or _sin_min_angle(pc, pv, pa) < _SIN_OK:
+            continue
+        rt = cand[lf_root[g]]
+        if not _barycentric(pa, vertex_pos[face_vert[rt, 0]], vertex_pos[face_vert[rt, 1]],
+                            vertex_pos[face_vert[rt, 2]], ba):
+            continue
+        ju = (jg + 1) % 3
+        for k in range(3):
+            bu[k] = lf_bary[g, ju, k]
+            bv[k] = lf_bary[g, jg, k]
+        _flip(lf_v, lf_bary, f, iu, g, jg)  # f = (u, c, a), g = (c, v, a)
+        # every corner in g's root: u and v as g had them (c comes from g already), a projected
+        for k in range(3):
+            lf_bary[f, 0, k] = bu[k]
+            lf_bary[g, 1, k] = bv[k]
+        lf_root[f] = lf_root[g]
+        lf_changed[g] = True
+        for k in range(3):
+            lf_bary[f, 2, k] = ba[k]
+            lf_bary[g, 2, k] = ba[k]
 
 
 @njit(cache=True, nogil=True)
