@@ -544,6 +544,20 @@ def test_a_needle_left_by_a_cut_near_a_thin_corner_is_mended_by_rungs():
 # -- apexes ------------------------------------------------------------------------------------------------------
 
 
+CREASED_CAP_XY = {"A": (0.0, 0.0), "B": (155.0, 0.0), "C": (124.0, 62.0), "P": (60.0, 30.0), "Q": (147.25, 15.5),
+                  "X": (73.0, 0.96), "N": (77.0, -60.0)}
+CREASED_CAP_TRIS = [("ABX", 0), ("AXP", 0), ("XBQ", 0), ("XQC", 0), ("XCP", 0), ("ANB", 1)]
+
+
+def creased_cap(cap):
+    """The creased box's cap of seed 101, step 36, in the plane (see the two tests below): (loc, roots, lv_pos,
+    lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, area), X an existing vertex."""
+    mesh = planar_local_mesh(CREASED_CAP_XY, ["ABC", "ANB"], CREASED_CAP_TRIS, cap)
+    loc, roots = mesh[0], mesh[1]
+    cut = np.array([[loc["P"], loc["X"], 0], [loc["X"], loc["Q"], 0]], np.int64)
+    return (*mesh, cut, planar_area(roots[0]) + planar_area(roots[1]))
+
+
 def test_a_new_point_just_beyond_a_snap_from_a_long_edge_is_moved_onto_it():
     """After random strokes on the creased box (seed 101, step 36), in the plane: the cut P -> X -> Q turns at X,
     a point the step made 0.96 snap caps from the root's long edge AB, beyond the snap. The cap (A, B, X) has
@@ -551,14 +565,10 @@ def test_a_new_point_just_beyond_a_snap_from_a_long_edge_is_moved_onto_it():
     does. Moving X onto AB does: the cap goes and the face across AB is split at X."""
     from lacero_server.tear import kernels
     cap = 1e-3
-    xy = {"A": (0.0, 0.0), "B": (155.0, 0.0), "C": (124.0, 62.0), "P": (60.0, 30.0), "Q": (147.25, 15.5),
-          "X": (73.0, 0.96), "N": (77.0, -60.0)}
-    tris = [("ABX", 0), ("AXP", 0), ("XBQ", 0), ("XQC", 0), ("XCP", 0), ("ANB", 1)]
-    loc, roots, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt = planar_local_mesh(
-        xy, ["ABC", "ANB"], tris, cap)
+    tris = CREASED_CAP_TRIS
+    loc, roots, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, area = \
+        creased_cap(cap)
     lv_glob[loc["X"]] = -1  # made by the step
-    cut = np.array([[loc["P"], loc["X"], 0], [loc["X"], loc["Q"], 0]], np.int64)
-    area = planar_area(roots[0]) + planar_area(roots[1])
     assert reference_min_angle_sine(*lv_pos[lf_v[0]]) < kernels._SIN_1DEG
     assert_cap_splits_leave_a_sliver(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
                                      cut, cap)
@@ -572,8 +582,8 @@ def test_a_new_point_just_beyond_a_snap_from_a_long_edge_is_moved_onto_it():
     assert min(reference_min_angle_sine(*lv_pos[f]) for f in lf_v[fa]) > kernels._SIN_1DEG
     assert_patch_is_sound(lv_pos, lf_v, lf_bary, lf_root, fa, roots, area)
     # an existing vertex there never moves
-    loc, roots, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt = planar_local_mesh(
-        xy, ["ABC", "ANB"], tris, cap)
+    loc, roots, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, area = \
+        creased_cap(cap)
     before = lv_pos.copy()
     assert kernels._fix_apexes(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, 2,
                                cap) == 0
@@ -587,13 +597,9 @@ def test_a_cap_whose_apex_cannot_move_is_flipped_across_the_root_edge():
     those of X, just outside its edge AB."""
     from lacero_server.tear import kernels
     cap = 1e-3
-    xy = {"A": (0.0, 0.0), "B": (155.0, 0.0), "C": (124.0, 62.0), "P": (60.0, 30.0), "Q": (147.25, 15.5),
-          "X": (73.0, 0.96), "N": (77.0, -60.0)}
-    tris = [("ABX", 0), ("AXP", 0), ("XBQ", 0), ("XQC", 0), ("XCP", 0), ("ANB", 1)]
-    loc, roots, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt = planar_local_mesh(
-        xy, ["ABC", "ANB"], tris, cap)
-    cut = np.array([[loc["P"], loc["X"], 0], [loc["X"], loc["Q"], 0]], np.int64)
-    area = planar_area(roots[0]) + planar_area(roots[1])
+    tris = CREASED_CAP_TRIS
+    loc, roots, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, area = \
+        creased_cap(cap)
     vertex_pos = lv_pos.copy()  # the input mesh: its vertices are the local ones, its faces the two roots
     face_vert = np.array([[loc[g] for g in r] for r in ("ABC", "ANB")], np.int64)
     cand = np.array([0, 1], np.int64)
