@@ -624,3 +624,46 @@ def test_a_cap_whose_apex_cannot_move_is_flipped_across_the_root_edge():
     assert sum(planar_area(lv_pos[lf_v[f]]) for f in fa) == pytest.approx(area, rel=1e-12)
     _, count = edge_counts(lf_v[fa])
     assert count.max() <= 2
+
+
+def test_two_cut_edges_side_by_side_merge_into_one():
+    """After random strokes on the sphere (seed 113, step 93), in the plane: the cut runs from T to x and from T
+    to y, points the step made 0.1 snap caps apart, so the face (x, y, T) between the two cut edges has 0.7
+    degrees at T. Merging x into y removes it and the face across xy, and the two cut edges become one. If x and
+    y existed before the step, nothing changes: no vertex moves."""
+    from lacero_server.tear import kernels
+    cap = 1e-3
+    xy = {"A": (92.0, 14.0), "B": (108.0, 14.0), "T": (100.0, 28.0), "D": (100.05, 18.8), "x": (100.0, 20.0),
+          "y": (100.1, 20.0)}
+    tris = [("xyT", 0), ("yxD", 0), ("ADx", 0), ("AxT", 0), ("DBy", 0), ("yBT", 0), ("ABD", 0)]
+
+    def run(new):
+        loc, roots, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt = planar_local_mesh(
+            xy, ["ABT"], tris, cap)
+        for g in new:
+            lv_glob[loc[g]] = -1
+        cut = np.zeros((8, 3), np.int64)
+        cut[:2] = [[loc["T"], loc["x"], 0], [loc["T"], loc["y"], 0]]
+        ncut = np.array([2], np.int64)
+        vertex_pos = lv_pos.copy()
+        face_vert = np.array([[loc["A"], loc["B"], loc["T"]]], np.int64)
+        before = lv_pos.copy()
+        thin = [reference_min_angle_sine(*lv_pos[f]) < kernels._SIN_1DEG for f in lf_v[:cnt[1]]]
+        assert thin == [True] + [False] * (len(tris) - 1)  # the face between the cut edges only
+        assert_patch_is_sound(lv_pos, lf_v, lf_bary, lf_root, np.arange(cnt[1]), roots, planar_area(roots[0]))
+        kernels._merge_close_points(vertex_pos, face_vert, np.array([0], np.int64), lv_pos, lv_glob, lf_v, lf_alive,
+                                    lf_root, lf_bary, lf_changed, cnt, cut, ncut, np.array([[1.0, 0.0, 0.0, 0.1]]),
+                                    np.zeros((0, 5)), 0, np.full(3, -1.0), np.full(3, 1.0), 3 * cap, cap)
+        np.testing.assert_array_equal(lv_pos, before)
+        return loc, roots, lv_pos, lf_v, lf_alive, lf_bary, lf_root, cnt, cut[:ncut[0]]
+
+    loc, roots, lv_pos, lf_v, lf_alive, lf_bary, lf_root, cnt, cut = run(new=("x", "y"))
+    fa = np.flatnonzero(lf_alive[:cnt[1]])
+    assert len(fa) == len(tris) - 2
+    assert loc["x"] not in lf_v[fa]
+    assert min(reference_min_angle_sine(*lv_pos[f]) for f in lf_v[fa]) > kernels._SIN_1DEG
+    assert sorted(cut[0, :2]) == sorted((loc["T"], loc["y"])) and len(cut) == 1
+    assert_patch_is_sound(lv_pos, lf_v, lf_bary, lf_root, fa, roots, planar_area(roots[0]))
+
+    loc, roots, lv_pos, lf_v, lf_alive, lf_bary, lf_root, cnt, cut = run(new=())
+    assert lf_alive[:cnt[1]].all() and len(cut) == 2

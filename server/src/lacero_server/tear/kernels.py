@@ -2316,10 +2316,11 @@ def _box_violation(lv_pos, lf_v, f, x, cons, ncons, tol):
 
 @njit(cache=True, nogil=True)
 def _mend(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
-          cut, ncut_box, snap_base, snap_rel, snap_cap, snap_plane, sin_steiner, cap_planes):
+          cut, ncut_box, snap_base, snap_rel, snap_cap, snap_plane, sin_steiner, cap_planes, planes, boxes, nboxes, lo,
+          hi, near):
     """The quality passes after the cut, in order: Steiner points for faces under ``sin_steiner``, cap splits
-    under 3 degrees (their points kept from ``cap_planes``), apexes, rungs. Returns 0, or a negative status on
-    a full buffer."""
+    under 3 degrees (their points kept from ``cap_planes``), apexes, rungs, flips across root edges, merges of
+    close points. Returns 0, or a negative status on a full buffer."""
     r = _fix_slivers(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
                      lf_changed, cnt, cut, ncut_box[0], sin_steiner)
     if r < 0:
@@ -2338,7 +2339,200 @@ def _mend(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root,
         return r
     _flip_caps_across(vertex_pos, face_vert, cand, lv_pos, lf_v, lf_alive, lf_root, lf_bary, lf_changed, cnt, cut,
                       ncut_box[0], snap_cap)
+    _merge_close_points(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_bary, lf_changed,
+                        cnt, cut, ncut_box, planes, boxes, nboxes, lo, hi, near, snap_cap)
     return 0
+
+
+@njit(cache=True, nogil=True)
+def _faces_at(lf_v, lf_alive, nlf, x, out):
+    """The alive faces with corner x into ``out``; their count, or -1 if ``out`` is too small."""
+    n = 0
+    for h in range(nlf):
+        if lf_alive[h] and (lf_v[h, 0] == x or lf_v[h, 1] == x or lf_v[h, 2] == x):
+            if n >= out.shape[0]:
+                return -1
+            out[n] = h
+            n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _corner_of(lf_v, h, x):
+    for i in range(3):
+        if lf_v[h, i] == x:
+            return i
+    return -1
+
+
+@njit(cache=True, nogil=True)
+def _on_boundary(lf_v, fs, n, x):
+    """Whether an edge at x has one face only among faces ``fs[:n]`` (all the faces at x)."""
+    for r in range(n):
+        h = fs[r]
+        i = _corner_of(lf_v, h, x)
+        for z in (lf_v[h, (i + 1) % 3], lf_v[h, (i + 2) % 3]):
+            m = 0
+            for q in range(n):
+                if _face_edge_slot(lf_v, fs[q], x, z) >= 0:
+                    m += 1
+            if m == 1:
+                return True
+    return False
+
+
+@njit(cache=True, nogil=True)
+def _try_merge(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_bary, lf_changed, cnt, cut,
+               ncut_box, planes, boxes, nboxes, lo, hi, near, x, y, fx, fy, ba):
+    """Merge point x, which this step made, into y: the faces at both go, x is y in the others. Only where the
+    mesh stays a manifold (no edge gains a face, no boundary or cut is pinched), no face folds and fewer faces
+    are under 1 degree. Returns whether it merged."""
+    nlf = cnt[1]
+    if lv_glob[x] >= 0 or not _all_faces_local(lv_pos, lv_glob, y, planes, boxes, nboxes, lo, hi, near):
+        return False
+    nx = _faces_at(lf_v, lf_alive, nlf, x, fx)
+    ny = _faces_at(lf_v, lf_alive, nlf, y, fy)
+    if nx < 0 or ny < 0:
+        return False
+    # the faces at both (1 or 2) and their third corners; any other common neighbour would give an edge 3 faces
+    nxy = 0
+    t0 = -1
+    t1 = -1
+    for r in range(nx):
+        h = fx[r]
+        if _corner_of(lf_v, h, y) >= 0:
+            t = lf_v[h, 0] + lf_v[h, 1] + lf_v[h, 2] - x - y
+            if nxy == 0:
+                t0 = t
+            else:
+                t1 = t
+            nxy += 1
+    if nxy == 0 or nxy > 2:
+        return False
+    for r in range(nx):
+        h = fx[r]
+        if _corner_of(lf_v, h, y) >= 0:
+            continue
+        for i in range(3):
+            z = lf_v[h, i]
+            if z == x or z == t0 or z == t1:
+                continue
+            for q in range(ny):
+                if _face_edge_slot(lf_v, fy[q], y, z) >= 0:
+                    return False
+    # a cut, like a boundary, may only be followed: two points on it merge along it
+    cx = False
+    cy = False
+    ncut = ncut_box[0]
+    for k in range(ncut):
+        if cut[k, 0] == x or cut[k, 1] == x:
+            cx = True
+        if cut[k, 0] == y or cut[k, 1] == y:
+            cy = True
+    # (or where both run to a third corner of a face at both: the two cut edges there become one)
+    if cx and cy and not _is_cut(cut, ncut, x, y) and not (
+            t0 >= 0 and _is_cut(cut, ncut, x, t0) and _is_cut(cut, ncut, y, t0)) and not (
+            t1 >= 0 and _is_cut(cut, ncut, x, t1) and _is_cut(cut, ncut, y, t1)):
+        return False
+    if nxy == 2 and _on_boundary(lf_v, fx, nx, x) and _on_boundary(lf_v, fy, ny, y):
+        return False
+    # no fold, and fewer faces under 1 degree
+    before = 0
+    after = 0
+    py = lv_pos[y]
+    for r in range(nx):
+        h = fx[r]
+        pa, pb, pc = lv_pos[lf_v[h, 0]], lv_pos[lf_v[h, 1]], lv_pos[lf_v[h, 2]]
+        if _sin_min_angle(pa, pb, pc) < _SIN_1DEG:
+            before += 1
+        if _corner_of(lf_v, h, y) >= 0:
+            continue
+        i = _corner_of(lf_v, h, x)
+        n0 = _cross(pa, pb, pc)
+        qa = py if i == 0 else pa
+        qb = py if i == 1 else pb
+        qc = py if i == 2 else pc
+        n1 = _cross(qa, qb, qc)
+        if n0[0] * n1[0] + n0[1] * n1[1] + n0[2] * n1[2] <= 0.0:
+            return False
+        if _sin_min_angle(qa, qb, qc) < _SIN_1DEG:
+            after += 1
+    if after >= before:
+        return False
+    # merge: y's coordinates in each face's root, as a face of that root at y has them, else its projection
+    for r in range(nx):
+        h = fx[r]
+        lf_changed[h] = True
+        if _corner_of(lf_v, h, y) >= 0:
+            lf_alive[h] = False
+            continue
+        i = _corner_of(lf_v, h, x)
+        lf_v[h, i] = y
+        found = False
+        for q in range(ny):
+            g = fy[q]
+            if lf_root[g] == lf_root[h]:
+                j = _corner_of(lf_v, g, y)
+                for k in range(3):
+                    lf_bary[h, i, k] = lf_bary[g, j, k]
+                found = True
+                break
+        if not found:
+            rt = cand[lf_root[h]]
+            _barycentric(lv_pos[y], vertex_pos[face_vert[rt, 0]], vertex_pos[face_vert[rt, 1]],
+                         vertex_pos[face_vert[rt, 2]], ba)
+            for k in range(3):
+                lf_bary[h, i, k] = ba[k]
+    # the cut follows: x is y in it; the edge xy and a repeated edge go
+    k = 0
+    while k < ncut_box[0]:
+        for c in range(2):
+            if cut[k, c] == x:
+                cut[k, c] = y
+        a = cut[k, 0]
+        b = cut[k, 1]
+        if a == b or _is_cut(cut, k, a, b):
+            last = ncut_box[0] - 1
+            for c in range(3):
+                cut[k, c] = cut[last, c]
+            ncut_box[0] = last
+        else:
+            k += 1
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _merge_close_points(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_bary, lf_changed,
+                        cnt, cut, ncut_box, planes, boxes, nboxes, lo, hi, near, snap_cap):
+    """The last resort for a needle: a changed face under 1 degree whose shortest edge is shorter than a snap
+    cap, its two ends points that two cuts, or a cut and a quality pass, made side by side. A point the step
+    made is merged into the other end (:func:`_try_merge`); no vertex that existed moves."""
+    fx = np.empty(0, np.int64)
+    fy = np.empty(0, np.int64)
+    ba = np.empty(3)
+    for f in range(cnt[1]):
+        if not lf_alive[f] or not lf_changed[f]:
+            continue
+        if _sin_min_angle(lv_pos[lf_v[f, 0]], lv_pos[lf_v[f, 1]], lv_pos[lf_v[f, 2]]) >= _SIN_1DEG:
+            continue
+        j = 0
+        best = 1e300
+        for i in range(3):
+            d = _dist(_pt(lv_pos, lf_v[f, i]), _pt(lv_pos, lf_v[f, (i + 1) % 3]))
+            if d < best:
+                best = d
+                j = i
+        if best >= snap_cap:
+            continue
+        if fx.shape[0] == 0:
+            fx = np.empty(64, np.int64)
+            fy = np.empty(64, np.int64)
+        a = lf_v[f, j]
+        b = lf_v[f, (j + 1) % 3]
+        if not _try_merge(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_bary, lf_changed,
+                          cnt, cut, ncut_box, planes, boxes, nboxes, lo, hi, near, a, b, fx, fy, ba):
+            _try_merge(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_bary, lf_changed,
+                       cnt, cut, ncut_box, planes, boxes, nboxes, lo, hi, near, b, a, fx, fy, ba)
 
 
 @njit(cache=True, nogil=True)
@@ -2404,14 +2598,21 @@ def _flip_caps_across(vertex_pos, face_vert, cand, lv_pos, lf_v, lf_alive, lf_ro
 
 
 @njit(cache=True, nogil=True)
-def _all_faces_local(lv_pos, lv_glob, v, boxes, nboxes, lo, hi, near):
+def _all_faces_local(lv_pos, lv_glob, v, planes, boxes, nboxes, lo, hi, near):
     """Whether every face at local vertex v is in the local mesh: v is new, or it lies in the query box and
-    within ``near`` of a box's slab, so that plan_step kept every face at it."""
+    within ``near`` of a box's slab (of a cut plane, for a width-0 tear), so that plan_step kept every face at
+    it."""
     if lv_glob[v] < 0:
         return True
     for k in range(3):
         if lv_pos[v, k] < lo[k] or lv_pos[v, k] > hi[k]:
             return False
+    if nboxes == 0:
+        for p in range(planes.shape[0]):
+            sv = planes[p, 0] * lv_pos[v, 0] + planes[p, 1] * lv_pos[v, 1] + planes[p, 2] * lv_pos[v, 2] \
+                - planes[p, 3]
+            if abs(sv) <= near:
+                return True
     for b in range(nboxes):
         sv = boxes[b, 0] * lv_pos[v, 0] + boxes[b, 1] * lv_pos[v, 1] + boxes[b, 2] * lv_pos[v, 2] - boxes[b, 3]
         if abs(sv) <= boxes[b, 4] + near:
@@ -2420,7 +2621,8 @@ def _all_faces_local(lv_pos, lv_glob, v, boxes, nboxes, lo, hi, near):
 
 
 @njit(cache=True, nogil=True)
-def _remove_shreds(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, gone, ngone, boxes, nboxes, lo, hi, near):
+def _remove_shreds(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, gone, ngone, planes, boxes, nboxes, lo, hi,
+                   near):
     """Remove every face the gap left with no neighbour. Where the tissue's surface lies within the plane snap
     of a box side, a face beside the boundary can be judged outside the gap while its neighbours are judged
     inside (now or by an earlier step); it would float in the hole. Such a shred goes with the gap.
@@ -2458,8 +2660,8 @@ def _remove_shreds(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, gone, ngone
                         break
             if across:
                 lost = True
-            elif not (_all_faces_local(lv_pos, lv_glob, u, boxes, nboxes, lo, hi, near)
-                      and _all_faces_local(lv_pos, lv_glob, v, boxes, nboxes, lo, hi, near)):
+            elif not (_all_faces_local(lv_pos, lv_glob, u, planes, boxes, nboxes, lo, hi, near)
+                      and _all_faces_local(lv_pos, lv_glob, v, planes, boxes, nboxes, lo, hi, near)):
                 shred = False
                 break
         if shred and lost:
@@ -2592,7 +2794,8 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
     if nboxes == 0:
         # Steiner points before the split: the cavities then see one vertex per cut vertex
         r = _mend(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
-                  lf_changed, cnt, cut, ncut_box, snap_base, snap_rel, snap_cap, snap_plane, _SIN_FIX, planes)
+                  lf_changed, cnt, cut, ncut_box, snap_base, snap_rel, snap_cap, snap_plane, _SIN_FIX, planes, planes,
+                  boxes, nboxes, lo, hi, near)
         if r < 0:
             counts[STATUS] = r
             return
@@ -2626,7 +2829,8 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
                     gone[ngone] = f
                     ngone += 1
                     break
-        _remove_shreds(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, gone, ngone, boxes, nboxes, lo, hi, near)
+        _remove_shreds(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, gone, ngone, planes, boxes, nboxes, lo, hi,
+                       near)
         # Steiner points after the removal (cavities are made of faces that stay), and only under 1 degree:
         # points beside the gap lie next to the planes the next step cuts along. Caps under 3 degrees are split
         # too: a face the step leaves at a few degrees beside the gap is cut by the next box's sides or cap
@@ -2634,7 +2838,7 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
         # sides, which the next step cuts along.
         r = _mend(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
                   lf_changed, cnt, cut, ncut_box, snap_base, snap_rel, snap_cap, snap_plane, _SIN_1DEG,
-                  planes[:2])
+                  planes[:2], planes, boxes, nboxes, lo, hi, near)
         if r < 0:
             counts[STATUS] = r
             return
