@@ -630,20 +630,21 @@ def test_two_cut_edges_side_by_side_merge_into_one():
     """After random strokes on the sphere (seed 113, step 93), in the plane: the cut runs from T to x and from T
     to y, points the step made 0.1 snap caps apart, so the face (x, y, T) between the two cut edges has 0.7
     degrees at T. Merging x into y removes it and the face across xy, and the two cut edges become one. If x and
-    y existed before the step, nothing changes: no vertex moves."""
+    y existed before the step, nothing changes: no vertex moves. A cut broken between x and y (creased box, seed
+    122, step 49: T -> x and y -> B) is joined by the same merge."""
     from lacero_server.tear import kernels
     cap = 1e-3
     xy = {"A": (92.0, 14.0), "B": (108.0, 14.0), "T": (100.0, 28.0), "D": (100.05, 18.8), "x": (100.0, 20.0),
           "y": (100.1, 20.0)}
     tris = [("xyT", 0), ("yxD", 0), ("ADx", 0), ("AxT", 0), ("DBy", 0), ("yBT", 0), ("ABD", 0)]
 
-    def run(new):
+    def run(new, cut_edges=("Tx", "Ty")):
         loc, roots, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt = planar_local_mesh(
             xy, ["ABT"], tris, cap)
         for g in new:
             lv_glob[loc[g]] = -1
         cut = np.zeros((8, 3), np.int64)
-        cut[:2] = [[loc["T"], loc["x"], 0], [loc["T"], loc["y"], 0]]
+        cut[:2] = [[loc[a], loc[b], 0] for a, b in cut_edges]
         ncut = np.array([2], np.int64)
         vertex_pos = lv_pos.copy()
         face_vert = np.array([[loc["A"], loc["B"], loc["T"]]], np.int64)
@@ -667,3 +668,10 @@ def test_two_cut_edges_side_by_side_merge_into_one():
 
     loc, roots, lv_pos, lf_v, lf_alive, lf_bary, lf_root, cnt, cut = run(new=())
     assert lf_alive[:cnt[1]].all() and len(cut) == 2
+
+    loc, roots, lv_pos, lf_v, lf_alive, lf_bary, lf_root, cnt, cut = run(new=("x", "y"), cut_edges=("Tx", "yB"))
+    fa = np.flatnonzero(lf_alive[:cnt[1]])
+    assert len(fa) == len(tris) - 2
+    assert sorted(map(sorted, cut[:, :2].tolist())) == sorted([sorted((loc["T"], loc["y"])),
+                                                               sorted((loc["y"], loc["B"]))])
+    assert_patch_is_sound(lv_pos, lf_v, lf_bary, lf_root, fa, roots, planar_area(roots[0]))

@@ -2420,17 +2420,18 @@ def _try_merge(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_
             for q in range(ny):
                 if _face_edge_slot(lf_v, fy[q], y, z) >= 0:
                     return False
-    # a cut, like a boundary, may only be followed: two points on it merge along it
-    cx = False
-    cy = False
+    # a cut, like a boundary, may only be followed: two points on it merge along it, or where both run to a
+    # third corner of a face at both (the two cut edges there become one), or where the cut ends at both (a
+    # cut broken by rounding: the merge joins it)
+    cx = 0
+    cy = 0
     ncut = ncut_box[0]
     for k in range(ncut):
         if cut[k, 0] == x or cut[k, 1] == x:
-            cx = True
+            cx += 1
         if cut[k, 0] == y or cut[k, 1] == y:
-            cy = True
-    # (or where both run to a third corner of a face at both: the two cut edges there become one)
-    if cx and cy and not _is_cut(cut, ncut, x, y) and not (
+            cy += 1
+    if cx > 0 and cy > 0 and not _is_cut(cut, ncut, x, y) and not (cx == 1 and cy == 1) and not (
             t0 >= 0 and _is_cut(cut, ncut, x, t0) and _is_cut(cut, ncut, y, t0)) and not (
             t1 >= 0 and _is_cut(cut, ncut, x, t1) and _is_cut(cut, ncut, y, t1)):
         return False
