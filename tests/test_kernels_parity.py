@@ -675,3 +675,26 @@ def test_two_cut_edges_side_by_side_merge_into_one():
     assert sorted(map(sorted, cut[:, :2].tolist())) == sorted([sorted((loc["T"], loc["y"])),
                                                                sorted((loc["y"], loc["B"]))])
     assert_patch_is_sound(lv_pos, lf_v, lf_bary, lf_root, fa, roots, planar_area(roots[0]))
+
+
+def test_a_face_the_cut_runs_around_stays_attached_across_its_longest_cut_edge():
+    """A face (a, b, c) beside an old tear ab, whose corners all snapped onto this step's cut: the cut runs
+    along bc and ca, and would free the face, which the blade never did. Its longest cut edge bc leaves the cut;
+    a face still attached across an edge is left alone."""
+    from lacero_server.tear import kernels
+    cap = 1e-3
+    xy = {"a": (0.0, 0.0), "b": (10.0, 0.0), "c": (3.0, 0.5), "d": (6.0, 5.0), "e": (-4.0, 4.0)}
+    tris = [("abc", 0), ("cbd", 0), ("acd", 0), ("ade", 0)]
+
+    def run(cut_edges):
+        loc, roots, lv_pos, lv_glob, lf_v, lf_alive, *_, cnt = planar_local_mesh(xy, ["abd"], tris, cap)
+        cut = np.zeros((8, 3), np.int64)
+        cut[:len(cut_edges)] = [[loc[u], loc[v], 0] for u, v in cut_edges]
+        ncut = np.array([len(cut_edges)], np.int64)
+        kernels._keep_faces_attached(lv_pos, lv_glob, lf_v, lf_alive, cnt, cut, ncut, np.array([[0.0, 1.0, 0.0, 0.0]]),
+                                     np.full(3, -1.0), np.full(3, 1.0), 0.1)
+        names = {i: g for g, i in loc.items()}
+        return sorted("".join(sorted(names[u] + names[v])) for u, v in cut[:ncut[0], :2])
+
+    assert run(["bc", "ca"]) == ["ac"]  # no face across ab: the face now hangs on across bc (7.0 > 3.0 caps)
+    assert run(["bc"]) == ["bc"]  # attached across ca: nothing to do

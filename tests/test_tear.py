@@ -249,8 +249,9 @@ def test_random_strokes_over_many_seeds_keep_every_invariant(width):
     """Six random strokes on each generated mesh, over eight seeds. No new face under 1 degree either: before
     rungs, apexes and the 3-degree cap splits of destructive steps, the seeds left 8 on the sphere, 19 on the
     creased box and 4 on the thin plate at width 0.002 (1, 1, 2 at width 0). All are listed when one is back.
-    A gap leaves no face afloat in it: before shreds were removed with it, the thin plate kept one (seed 104).
-    At width 0 a face cut free on all three sides is a true fragment of the tissue, and stays."""
+    No face is left afloat either. Before shreds were removed with the gap, the thin plate kept one in a 2 mm
+    gap (seed 104). At width 0, a face whose corners all snapped onto the cut was cut off on every side (seed
+    105), before such a face was kept attached across one edge."""
     left = {}
     afloat = {}
     for seed in range(100, 108):
@@ -260,13 +261,13 @@ def test_random_strokes_over_many_seeds_keep_every_invariant(width):
             assert_valid(mesh, pos, faces, new_slivers=len(faces))  # every sliver is listed below
             if width == 0.0:
                 assert_original_vertices_unmoved(mesh, pos)
-            elif (n := isolated_face_count(live(mesh)[1]) - isolated_face_count(faces)) > 0:
+            if (n := isolated_face_count(live(mesh)[1]) - isolated_face_count(faces)) > 0:
                 afloat[(name, seed)] = n
             assert engine.defects == 0
             if (n := new_slivers(mesh, pos, faces)) > 0:
                 left[(name, seed)] = n
     assert not left, f"new faces under 1 degree: {left}"
-    assert not afloat, f"faces afloat in a gap: {afloat}"
+    assert not afloat, f"faces afloat: {afloat}"
 
 
 def centroids_inside_gaps(mesh, results, width, margin) -> int:

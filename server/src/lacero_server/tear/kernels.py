@@ -2688,6 +2688,51 @@ def _on_slab_side(lv_pos, lf_v, f, box, tol):
 
 
 @njit(cache=True, nogil=True)
+def _keep_faces_attached(lv_pos, lv_glob, lf_v, lf_alive, cnt, cut, ncut_box, planes, lo, hi, near):
+    """A straight cut frees no face: a face that it would cut on every side with a face across (the others are
+    the tissue's boundary, an earlier tear along the same line, say) is one whose corners all snapped onto
+    the cut, which then ran along its edges: a face lying in the plane, or one beside an old tear. It would come
+    off as a fragment the blade never freed. It stays on the side of the face across its longest cut edge: that
+    edge is taken off the cut."""
+    nlf = cnt[1]
+    boxes = np.zeros((0, 5))
+    on_cut = np.zeros(cnt[0], np.bool_)
+    for k in range(ncut_box[0]):
+        on_cut[cut[k, 0]] = True
+        on_cut[cut[k, 1]] = True
+    for f in range(nlf):
+        if not lf_alive[f] or int(on_cut[lf_v[f, 0]]) + int(on_cut[lf_v[f, 1]]) + int(on_cut[lf_v[f, 2]]) < 2:
+            continue
+        ncut = ncut_box[0]
+        j = -1
+        best = -1.0
+        free = True
+        for i in range(3):
+            a = lf_v[f, i]
+            b = lf_v[f, (i + 1) % 3]
+            if _is_cut(cut, ncut, a, b):
+                d = _dist(_pt(lv_pos, a), _pt(lv_pos, b))
+                if d > best:
+                    best = d
+                    j = i
+            elif _edge_partner(lf_v, lf_alive, nlf, a, b)[0] >= 0 or not (
+                    _all_faces_local(lv_pos, lv_glob, a, planes, boxes, 0, lo, hi, near)
+                    and _all_faces_local(lv_pos, lv_glob, b, planes, boxes, 0, lo, hi, near)):
+                free = False  # attached across this edge (or it may be: a face there is not local)
+                break
+        if not free or j < 0:
+            continue
+        a = lf_v[f, j]
+        b = lf_v[f, (j + 1) % 3]
+        for k in range(ncut):
+            if (cut[k, 0] == a and cut[k, 1] == b) or (cut[k, 0] == b and cut[k, 1] == a):
+                for c in range(3):
+                    cut[k, c] = cut[ncut - 1, c]
+                ncut_box[0] = ncut - 1
+                break
+
+
+@njit(cache=True, nogil=True)
 def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons, nbox_cons, nboxes, lo, hi,
               snap_base, snap_rel, snap_cap, snap_plane, vmap,
               out_vpos, out_fvert, out_froot, out_fbary, out_removed, out_lip_v, out_lip_dir, counts):
@@ -2790,6 +2835,8 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
             return
         defects += r
 
+    if nboxes == 0:
+        _keep_faces_attached(lv_pos, lv_glob, lf_v, lf_alive, cnt, cut, ncut_box, planes, lo, hi, near)
     _improve_angles(lv_pos, lf_v, lf_alive, lf_root, lf_bary, lf_changed, cnt, cut, ncut_box[0], 4)
     nlip_box = np.zeros(1, np.int64)
     if nboxes == 0:
