@@ -251,7 +251,8 @@ def test_random_strokes_over_many_seeds_keep_every_invariant(width):
     creased box and 4 on the thin plate at width 0.002 (1, 1, 2 at width 0). All are listed when one is back.
     No face is left afloat either. Before shreds were removed with the gap, the thin plate kept one in a 2 mm
     gap (seed 104). At width 0, a face whose corners all snapped onto the cut was cut off on every side (seed
-    105), before such a face was kept attached across one edge."""
+    105), before such a face was kept attached across one edge. Crossing strokes can free a true fragment (three
+    on the thin plate with seed 259); these seeds have none."""
     left = {}
     afloat = {}
     for seed in range(100, 108):
