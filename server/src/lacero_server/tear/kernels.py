@@ -2599,6 +2599,37 @@ def _flip_caps_across(vertex_pos, face_vert, cand, lv_pos, lf_v, lf_alive, lf_ro
 
 
 @njit(cache=True, nogil=True)
+def _vertex_faces(lf_v, lf_alive, nlv, nlf):
+    """The alive faces at each local vertex, as (start (nlv + 1,), faces): faces[start[v]:start[v + 1]]."""
+    start = np.zeros(nlv + 1, np.int64)
+    for f in range(nlf):
+        if lf_alive[f]:
+            for i in range(3):
+                start[lf_v[f, i] + 1] += 1
+    for v in range(nlv):
+        start[v + 1] += start[v]
+    fill = start[:nlv].copy()
+    faces = np.empty(start[nlv], np.int64)
+    for f in range(nlf):
+        if lf_alive[f]:
+            for i in range(3):
+                v = lf_v[f, i]
+                faces[fill[v]] = f
+                fill[v] += 1
+    return start, faces
+
+
+@njit(cache=True, nogil=True)
+def _partner_at(lf_v, lf_alive, start, vf, u, v):
+    """As _edge_partner, among the faces at u that :func:`_vertex_faces` listed (and are still alive)."""
+    for r in range(start[u], start[u + 1]):
+        h = vf[r]
+        if lf_alive[h] and _edge_corner(lf_v, h, u, v) >= 0:
+            return h
+    return -1
+
+
+@njit(cache=True, nogil=True)
 def _all_faces_local(lv_pos, lv_glob, v, planes, boxes, nboxes, lo, hi, near):
     """Whether every face at local vertex v is in the local mesh: v is new, or it lies in the query box and
     within ``near`` of a box's slab (of a cut plane, for a width-0 tear), so that plan_step kept every face at
@@ -2630,8 +2661,8 @@ def _remove_shreds(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, gone, ngone
 
     A shred is an alive face with a face of ``gone[:ngone]`` (the faces this gap removed) across one of its
     edges and no alive face across any: each of its other edges has a removed face across it, or none at all
-    where every face at the edge's ends is known to be local (:func:`_all_faces_local`). Only faces whose
-    three corners are corners of removed faces or ends of open edges are looked at."""
+    where every face at the edge's ends is known to be local (:func:`_all_faces_local`). Only faces with
+    two corners at removed faces are looked at, and only faces at an edge's end are searched for its partner."""
     if ngone == 0:
         return
     nlf = cnt[1]
@@ -2639,18 +2670,19 @@ def _remove_shreds(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, gone, ngone
     for r in range(ngone):
         for i in range(3):
             touched[lf_v[gone[r], i]] = True
+    start, vf = _vertex_faces(lf_v, lf_alive, cnt[0], nlf)
     for f in range(nlf):
         if not lf_alive[f]:
             continue
-        if not (touched[lf_v[f, 0]] or touched[lf_v[f, 1]] or touched[lf_v[f, 2]]):
+        # an edge with a removed face across has both ends touched
+        if int(touched[lf_v[f, 0]]) + int(touched[lf_v[f, 1]]) + int(touched[lf_v[f, 2]]) < 2:
             continue
         shred = True
         lost = False
         for j in range(3):
             u = lf_v[f, j]
             v = lf_v[f, (j + 1) % 3]
-            g, _ = _edge_partner(lf_v, lf_alive, nlf, u, v)
-            if g >= 0:
+            if _partner_at(lf_v, lf_alive, start, vf, u, v) >= 0:
                 shred = False
                 break
             across = False
@@ -2700,6 +2732,8 @@ def _keep_faces_attached(lv_pos, lv_glob, lf_v, lf_alive, cnt, cut, ncut_box, pl
     for k in range(ncut_box[0]):
         on_cut[cut[k, 0]] = True
         on_cut[cut[k, 1]] = True
+    start = np.zeros(1, np.int64)
+    vf = np.zeros(0, np.int64)
     for f in range(nlf):
         if not lf_alive[f] or int(on_cut[lf_v[f, 0]]) + int(on_cut[lf_v[f, 1]]) + int(on_cut[lf_v[f, 2]]) < 2:
             continue
@@ -2715,11 +2749,14 @@ def _keep_faces_attached(lv_pos, lv_glob, lf_v, lf_alive, cnt, cut, ncut_box, pl
                 if d > best:
                     best = d
                     j = i
-            elif _edge_partner(lf_v, lf_alive, nlf, a, b)[0] >= 0 or not (
-                    _all_faces_local(lv_pos, lv_glob, a, planes, boxes, 0, lo, hi, near)
-                    and _all_faces_local(lv_pos, lv_glob, b, planes, boxes, 0, lo, hi, near)):
-                free = False  # attached across this edge (or it may be: a face there is not local)
-                break
+            else:
+                if start.shape[0] == 1:
+                    start, vf = _vertex_faces(lf_v, lf_alive, cnt[0], nlf)
+                if _partner_at(lf_v, lf_alive, start, vf, a, b) >= 0 or not (
+                        _all_faces_local(lv_pos, lv_glob, a, planes, boxes, 0, lo, hi, near)
+                        and _all_faces_local(lv_pos, lv_glob, b, planes, boxes, 0, lo, hi, near)):
+                    free = False  # attached across this edge (or it may be: a face there is not local)
+                    break
         if not free or j < 0:
             continue
         a = lf_v[f, j]
