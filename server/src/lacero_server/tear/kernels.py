@@ -2549,6 +2549,9 @@ def _flip_caps_across(vertex_pos, face_vert, cand, lv_pos, lf_v, lf_alive, lf_ro
     ba = np.empty(3)
     bu = np.empty(3)
     bv = np.empty(3)
+    # the faces at each vertex, listed at the first cap and again after each flip (which changes them)
+    start = np.zeros(1, np.int64)
+    vf = np.zeros(0, np.int64)
     for f in range(nlf):
         if not lf_alive[f] or not lf_changed[f]:
             continue
@@ -2561,11 +2564,21 @@ def _flip_caps_across(vertex_pos, face_vert, cand, lv_pos, lf_v, lf_alive, lf_ro
         v = lf_v[f, (i + 2) % 3]
         if _is_cut(cut, ncut, u, v):
             continue
-        g, jg = _edge_partner(lf_v, lf_alive, nlf, u, v)
+        if start.shape[0] == 1:
+            start, vf = _vertex_faces(lf_v, lf_alive, cnt[0], nlf)
+        g = _partner_at(lf_v, lf_alive, start, vf, u, v)
         if g < 0 or lf_root[g] == lf_root[f]:
             continue  # same root: _improve_angles flips there already
+        jg = _edge_corner(lf_v, g, u, v)
         c = lf_v[g, (jg + 2) % 3]
-        if c == a or _has_edge(lf_v, lf_alive, nlf, a, c):
+        if c == a:
+            continue
+        dup = False
+        for r in range(start[a], start[a + 1]):
+            if lf_alive[vf[r]] and _face_edge_slot(lf_v, vf[r], a, c) >= 0:
+                dup = True
+                break
+        if dup:
             continue
         pa, pu, pv, pc = lv_pos[a], lv_pos[u], lv_pos[v], lv_pos[c]
         n = _cross(pv, pu, pc)  # g's normal
@@ -2596,6 +2609,7 @@ def _flip_caps_across(vertex_pos, face_vert, cand, lv_pos, lf_v, lf_alive, lf_ro
         for k in range(3):
             lf_bary[f, 2, k] = ba[k]
             lf_bary[g, 2, k] = ba[k]
+        start = np.zeros(1, np.int64)
 
 
 @njit(cache=True, nogil=True)
