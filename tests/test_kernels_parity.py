@@ -604,8 +604,8 @@ def test_a_cap_whose_apex_cannot_move_is_flipped_across_the_root_edge():
     face_vert = np.array([[loc[g] for g in r] for r in ("ABC", "ANB")], np.int64)
     cand = np.array([0, 1], np.int64)
     before = lv_pos.copy()
-    kernels._flip_caps_across(vertex_pos, face_vert, cand, lv_pos, lf_v, lf_alive, lf_root, lf_bary, lf_changed,
-                              cnt, cut, 2, cap)
+    assert kernels._flip_caps_across(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag,
+                                     lf_bary, lf_changed, cnt, cut, 2, cap) == 0
     np.testing.assert_array_equal(lv_pos, before)  # nothing moved
     fa = np.flatnonzero(lf_alive[:cnt[1]])
     assert cnt[1] == len(tris) == len(fa)  # a flip: no face made
@@ -698,3 +698,35 @@ def test_a_face_the_cut_runs_around_stays_attached_across_its_longest_cut_edge()
 
     assert run(["bc", "ca"]) == ["ac"]  # no face across ab: the face now hangs on across bc (7.0 > 3.0 caps)
     assert run(["bc"]) == ["bc"]  # attached across ca: nothing to do
+
+
+def test_a_cap_whose_flip_would_fold_gets_a_point_inside_the_quad():
+    """After random strokes on the thin plate (seed 131), in the plane: the cap (u, v, a) has 0.53 degrees at v,
+    and the face across uv, of another root, reaches past v to c, so the quad (u, c, v, a) is not convex and
+    uv cannot be flipped. A point inside it, in that root's plane, fanned to its four corners, leaves no face
+    under 1 degree: the four faces belong to that root and keep the quad's area."""
+    from lacero_server.tear import kernels
+    cap = 1e-3
+    xy = {"u": (0.0, 0.0), "v": (28.887, 0.0), "a": (6.94, 0.205), "c": (52.303, -2.808)}
+    loc, roots, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt = planar_local_mesh(
+        xy, ["uva", "vuc"], [("uva", 0), ("vuc", 1)], cap)
+    area = planar_area(roots[0]) + planar_area(roots[1])
+    assert reference_min_angle_sine(*lv_pos[lf_v[0]]) < kernels._SIN_1DEG
+    vertex_pos = lv_pos.copy()
+    face_vert = np.array([[loc[g] for g in r] for r in ("uva", "vuc")], np.int64)
+    cut = np.zeros((1, 3), np.int64)
+    assert kernels._flip_caps_across(vertex_pos, face_vert, np.array([0, 1], np.int64), lv_pos, lv_glob, lf_v,
+                                     lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, 0, cap) == 0
+    assert cnt[0] == 5 and lv_glob[4] == -1  # one point made
+    assert lv_pos[4, 2] == 0.0
+    fa = np.flatnonzero(lf_alive[:cnt[1]])
+    assert len(fa) == 4 and (lf_root[fa] == 1).all() and lf_changed[fa].all()
+    assert (lf_v[fa] == 4).any(axis=1).all()
+    assert min(reference_min_angle_sine(*lv_pos[f]) for f in lf_v[fa]) > kernels._SIN_1DEG
+    for f in fa:  # a lies outside root 1, just beyond uv: its coordinates there have a negative component
+        np.testing.assert_allclose(lf_bary[f] @ roots[1], lv_pos[lf_v[f]], atol=1e-15)
+    assert lf_bary[fa].min() < 0
+    assert sum(planar_area(lv_pos[lf_v[f]]) for f in fa) == pytest.approx(area, rel=1e-12)
+    assert all(planar_area(lv_pos[lf_v[f]]) > 0 for f in fa)
+    _, count = edge_counts(lf_v[fa])
+    assert count.max() <= 2

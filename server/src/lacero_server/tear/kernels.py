@@ -2337,8 +2337,10 @@ def _mend(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root,
                      snap_base, snap_rel, snap_cap)
     if r < 0:
         return r
-    _flip_caps_across(vertex_pos, face_vert, cand, lv_pos, lf_v, lf_alive, lf_root, lf_bary, lf_changed, cnt, cut,
-                      ncut_box[0], snap_cap)
+    r = _flip_caps_across(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
+                          lf_changed, cnt, cut, ncut_box[0], snap_cap)
+    if r < 0:
+        return r
     _merge_close_points(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_bary, lf_changed,
                         cnt, cut, ncut_box, planes, boxes, nboxes, lo, hi, near, snap_cap)
     return 0
@@ -2537,21 +2539,31 @@ def _merge_close_points(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_a
 
 
 @njit(cache=True, nogil=True)
-def _flip_caps_across(vertex_pos, face_vert, cand, lv_pos, lf_v, lf_alive, lf_root, lf_bary, lf_changed, cnt, cut,
-                      ncut, snap_cap):
+def _flip_caps_across(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
+                      lf_changed, cnt, cut, ncut, snap_cap):
     """The last resort for a cap: a changed face under 1 degree whose widest corner a lies close to the
     opposite edge uv, where that edge is a root edge (so no pass above may flip it) and a cannot move (an
-    existing vertex, or one on another root edge). Flip uv with the face across it, of the other root, when
-    the quad is convex, a lies within ``snap_cap`` of that face's plane (the surface moves by no more than a
-    snap), and both new faces reach 1 degree. Both new faces belong to the other face's root; a's barycentric
-    coordinates there are those of its projection, within a snap of that root's edge."""
+    existing vertex, or one on another root edge). Where a lies within ``snap_cap`` of the plane of the face
+    across uv, of the other root (so the surface moves by no more than a snap):
+    - flip uv with that face when the quad is convex and both new faces reach 1 degree;
+    - else put a point S inside the quad (u, c, v, a), in that face's plane, where its fan's smallest angle is
+      largest (:func:`_place_steiner`), and fan the quad around it if every face reaches 1 degree.
+    The new faces belong to the other face's root; a's barycentric coordinates there are those of its
+    projection, within a snap of that root's edge. Returns 0, or a negative status on a full buffer."""
     nlf = cnt[1]
     ba = np.empty(3)
     bu = np.empty(3)
     bv = np.empty(3)
-    # the faces at each vertex, listed at the first cap and again after each flip (which changes them)
+    # the faces at each vertex, listed at the first cap and again after each change (which changes them)
     start = np.zeros(1, np.int64)
     vf = np.zeros(0, np.int64)
+    px = np.empty(4)
+    py = np.empty(4)
+    le = np.empty(4)
+    sx = np.empty(16)
+    sy = np.empty(16)
+    tx = np.empty(16)
+    ty = np.empty(16)
     for f in range(nlf):
         if not lf_alive[f] or not lf_changed[f]:
             continue
@@ -2573,13 +2585,6 @@ def _flip_caps_across(vertex_pos, face_vert, cand, lv_pos, lf_v, lf_alive, lf_ro
         c = lf_v[g, (jg + 2) % 3]
         if c == a:
             continue
-        dup = False
-        for r in range(start[a], start[a + 1]):
-            if lf_alive[vf[r]] and _face_edge_slot(lf_v, vf[r], a, c) >= 0:
-                dup = True
-                break
-        if dup:
-            continue
         pa, pu, pv, pc = lv_pos[a], lv_pos[u], lv_pos[v], lv_pos[c]
         n = _cross(pv, pu, pc)  # g's normal
         ln = np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
@@ -2587,29 +2592,96 @@ def _flip_caps_across(vertex_pos, face_vert, cand, lv_pos, lf_v, lf_alive, lf_ro
             continue
         if abs(n[0] * (pa[0] - pu[0]) + n[1] * (pa[1] - pu[1]) + n[2] * (pa[2] - pu[2])) > snap_cap * ln:
             continue
-        if not _flip_improves(pu, pv, pa, pc):
-            continue
-        if _sin_min_angle(pu, pc, pa) < _SIN_OK or _sin_min_angle(pc, pv, pa) < _SIN_OK:
-            continue
         rt = cand[lf_root[g]]
-        if not _barycentric(pa, vertex_pos[face_vert[rt, 0]], vertex_pos[face_vert[rt, 1]],
-                            vertex_pos[face_vert[rt, 2]], ba):
+        r0, r1, r2 = vertex_pos[face_vert[rt, 0]], vertex_pos[face_vert[rt, 1]], vertex_pos[face_vert[rt, 2]]
+        if not _barycentric(pa, r0, r1, r2, ba):
             continue
         ju = (jg + 1) % 3
         for k in range(3):
             bu[k] = lf_bary[g, ju, k]
             bv[k] = lf_bary[g, jg, k]
-        _flip(lf_v, lf_bary, f, iu, g, jg)  # f = (u, c, a), g = (c, v, a)
-        # every corner in g's root: u and v as g had them (c comes from g already), a projected
+        dup = False
+        for r in range(start[a], start[a + 1]):
+            if lf_alive[vf[r]] and _face_edge_slot(lf_v, vf[r], a, c) >= 0:
+                dup = True
+                break
+        if not dup and _flip_improves(pu, pv, pa, pc) and _sin_min_angle(pu, pc, pa) >= _SIN_OK \
+                and _sin_min_angle(pc, pv, pa) >= _SIN_OK:
+            _flip(lf_v, lf_bary, f, iu, g, jg)  # f = (u, c, a), g = (c, v, a)
+            # every corner in g's root: u and v as g had them (c comes from g already), a projected
+            for k in range(3):
+                lf_bary[f, 0, k] = bu[k]
+                lf_bary[g, 1, k] = bv[k]
+            lf_root[f] = lf_root[g]
+            lf_changed[g] = True
+            for k in range(3):
+                lf_bary[f, 2, k] = ba[k]
+                lf_bary[g, 2, k] = ba[k]
+            start = np.zeros(1, np.int64)
+            continue
+        # the quad u -> c -> v -> a (counter-clockwise about g's normal) in g's plane: x along uv
+        e1 = np.empty(3)
+        e2 = np.empty(3)
+        luv = _dist(_pt(lv_pos, u), _pt(lv_pos, v))
         for k in range(3):
-            lf_bary[f, 0, k] = bu[k]
-            lf_bary[g, 1, k] = bv[k]
-        lf_root[f] = lf_root[g]
+            e1[k] = (pv[k] - pu[k]) / luv
+        e2[0] = (n[1] * e1[2] - n[2] * e1[1]) / ln
+        e2[1] = (n[2] * e1[0] - n[0] * e1[2]) / ln
+        e2[2] = (n[0] * e1[1] - n[1] * e1[0]) / ln
+        quad = (u, c, v, a)
+        for q in range(4):
+            w = quad[q]
+            px[q] = (lv_pos[w, 0] - pu[0]) * e1[0] + (lv_pos[w, 1] - pu[1]) * e1[1] + (lv_pos[w, 2] - pu[2]) * e1[2]
+            py[q] = (lv_pos[w, 0] - pu[0]) * e2[0] + (lv_pos[w, 1] - pu[1]) * e2[1] + (lv_pos[w, 2] - pu[2]) * e2[2]
+        for q in range(4):
+            r = q + 1 if q < 3 else 0
+            le[q] = np.sqrt((px[r] - px[q]) ** 2 + (py[r] - py[q]) ** 2)
+        qual, ssx, ssy = _place_steiner(px, py, le, 4, sx, sy, tx, ty)
+        if qual < _SIN_OK:
+            continue
+        xs = np.empty(3)
+        for k in range(3):
+            xs[k] = pu[k] + ssx * e1[k] + ssy * e2[k]
+        ok = True
+        for q in range(4):
+            r = q + 1 if q < 3 else 0
+            if _sin_min_angle(lv_pos[quad[q]], lv_pos[quad[r]], xs) < _SIN_OK:
+                ok = False  # in 3D, with a just off the plane
+                break
+        if not ok:
+            continue
+        bs = np.empty(3)
+        if not _barycentric(xs, r0, r1, r2, bs):
+            continue
+        bc = np.empty(3)
+        for k in range(3):
+            bc[k] = lf_bary[g, (jg + 2) % 3, k]
+        sv = _new_vertex(lv_pos, lv_glob, cnt, xs)
+        if sv < 0:
+            return FULL_VERTICES
+        for q in range(4):
+            r = q + 1 if q < 3 else 0
+            h = _new_face(lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, g, quad[q], quad[r], sv)
+            if h < 0:
+                return FULL_FACES
+            for j in range(2):
+                w = quad[q] if j == 0 else quad[r]
+                for k in range(3):
+                    if w == u:
+                        lf_bary[h, j, k] = bu[k]
+                    elif w == v:
+                        lf_bary[h, j, k] = bv[k]
+                    elif w == c:
+                        lf_bary[h, j, k] = bc[k]
+                    else:
+                        lf_bary[h, j, k] = ba[k]
+            for k in range(3):
+                lf_bary[h, 2, k] = bs[k]
+        lf_alive[f] = False
+        lf_alive[g] = False
         lf_changed[g] = True
-        for k in range(3):
-            lf_bary[f, 2, k] = ba[k]
-            lf_bary[g, 2, k] = ba[k]
         start = np.zeros(1, np.int64)
+    return 0
 
 
 @njit(cache=True, nogil=True)
