@@ -549,10 +549,11 @@ CREASED_CAP_XY = {"A": (0.0, 0.0), "B": (155.0, 0.0), "C": (124.0, 62.0), "P": (
 CREASED_CAP_TRIS = [("ABX", 0), ("AXP", 0), ("XBQ", 0), ("XQC", 0), ("XCP", 0), ("ANB", 1)]
 
 
-def creased_cap(cap):
-    """The creased box's cap of seed 101, step 36, in the plane (see the two tests below): (loc, roots, lv_pos,
-    lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, area), X an existing vertex."""
-    mesh = planar_local_mesh(CREASED_CAP_XY, ["ABC", "ANB"], CREASED_CAP_TRIS, cap)
+def creased_cap(cap, changed=(0,)):
+    """The creased box's cap of seed 101, step 36, in the plane (see the tests below): (loc, roots, lv_pos,
+    lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, area), X an existing vertex, the
+    faces of the roots in ``changed`` changed by the step."""
+    mesh = planar_local_mesh(CREASED_CAP_XY, ["ABC", "ANB"], CREASED_CAP_TRIS, cap, changed)
     loc, roots = mesh[0], mesh[1]
     cut = np.array([[loc["P"], loc["X"], 0], [loc["X"], loc["Q"], 0]], np.int64)
     return (*mesh, cut, planar_area(roots[0]) + planar_area(roots[1]))
@@ -730,3 +731,23 @@ def test_a_cap_whose_flip_would_fold_gets_a_point_inside_the_quad():
     assert all(planar_area(lv_pos[lf_v[f]]) > 0 for f in fa)
     _, count = edge_counts(lf_v[fa])
     assert count.max() <= 2
+
+
+@pytest.mark.parametrize("changed, flipped", [((1,), True), ((), False)])
+def test_a_cap_an_earlier_step_left_is_flipped_beside_a_face_this_step_changed(changed, flipped):
+    """The cap of the cross-root flip test above, left by an earlier step: it is flipped when this step changed
+    the face across its long edge, and left alone when the step changed neither."""
+    from lacero_server.tear import kernels
+    cap = 1e-3
+    loc, roots, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, area = \
+        creased_cap(cap, changed)
+    face_vert = np.array([[loc[g] for g in r] for r in ("ABC", "ANB")], np.int64)
+    before = lf_v.copy()
+    assert kernels._flip_caps_across(lv_pos.copy(), face_vert, np.array([0, 1], np.int64), lv_pos, lv_glob, lf_v,
+                                     lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, 2, cap) == 0
+    fa = np.flatnonzero(lf_alive[:cnt[1]])
+    assert (min(reference_min_angle_sine(*lv_pos[f]) for f in lf_v[fa]) > kernels._SIN_1DEG) == flipped
+    if flipped:
+        assert lf_changed[[0, 5]].all()  # both faces are written
+    else:
+        np.testing.assert_array_equal(lf_v, before)

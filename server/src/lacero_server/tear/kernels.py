@@ -2541,10 +2541,11 @@ def _merge_close_points(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_a
 @njit(cache=True, nogil=True)
 def _flip_caps_across(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
                       lf_changed, cnt, cut, ncut, snap_cap):
-    """The last resort for a cap: a changed face under 1 degree whose widest corner a lies close to the
-    opposite edge uv, where that edge is a root edge (so no pass above may flip it) and a cannot move (an
-    existing vertex, or one on another root edge). Where a lies within ``snap_cap`` of the plane of the face
-    across uv, of the other root (so the surface moves by no more than a snap):
+    """The last resort for a cap: a face under 1 degree, changed by the step or beside a face it changed, whose
+    widest corner a lies close to the opposite edge uv, where that edge is a root edge (so no pass above may
+    flip it) and a cannot move (an existing vertex, or one on another root edge). Where a lies within
+    ``snap_cap`` of the plane of the face across uv, of the other root (so the surface moves by no more than a
+    snap):
     - flip uv with that face when the quad is convex and both new faces reach 1 degree;
     - else put a point S inside the quad (u, c, v, a), in that face's plane, where its fan's smallest angle is
       largest (:func:`_place_steiner`), and fan the quad around it if every face reaches 1 degree.
@@ -2565,7 +2566,7 @@ def _flip_caps_across(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_ali
     tx = np.empty(16)
     ty = np.empty(16)
     for f in range(nlf):
-        if not lf_alive[f] or not lf_changed[f]:
+        if not lf_alive[f]:
             continue
         if _sin_min_angle(lv_pos[lf_v[f, 0]], lv_pos[lf_v[f, 1]], lv_pos[lf_v[f, 2]]) >= _SIN_1DEG:
             continue
@@ -2581,6 +2582,8 @@ def _flip_caps_across(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_ali
         g = _partner_at(lf_v, lf_alive, start, vf, u, v)
         if g < 0 or lf_root[g] == lf_root[f]:
             continue  # same root: _improve_angles flips there already
+        if not lf_changed[f] and not lf_changed[g]:
+            continue  # neither is the step's: a sliver an earlier step left is mended beside this step's faces
         jg = _edge_corner(lf_v, g, u, v)
         c = lf_v[g, (jg + 2) % 3]
         if c == a:
@@ -2613,6 +2616,7 @@ def _flip_caps_across(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_ali
                 lf_bary[f, 0, k] = bu[k]
                 lf_bary[g, 1, k] = bv[k]
             lf_root[f] = lf_root[g]
+            lf_changed[f] = True
             lf_changed[g] = True
             for k in range(3):
                 lf_bary[f, 2, k] = ba[k]
@@ -2679,6 +2683,7 @@ def _flip_caps_across(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_ali
                 lf_bary[h, 2, k] = bs[k]
         lf_alive[f] = False
         lf_alive[g] = False
+        lf_changed[f] = True
         lf_changed[g] = True
         start = np.zeros(1, np.int64)
     return 0
