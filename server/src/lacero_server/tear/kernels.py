@@ -931,6 +931,32 @@ def _fan_quality(px, py, le, k, sx, sy):
 
 
 @njit(cache=True, nogil=True)
+def _fan_quality_over(px, py, le, k, sx, sy, floor):
+    """_fan_quality's smallest sine, where it is over ``floor``; as soon as a face (or a clockwise one) shows
+    that it is not, a value at or under ``floor``. For the search, which keeps only a point better than the
+    best so far, and most tries are not."""
+    worst = 1.0
+    for i in range(k):
+        j = i + 1 if i + 1 < k else 0
+        ax = px[i] - sx
+        ay = py[i] - sy
+        bx = px[j] - sx
+        by = py[j] - sy
+        cr = ax * by - ay * bx
+        if cr <= 0.0:
+            return -1.0
+        la = np.sqrt(ax * ax + ay * ay)
+        lb = np.sqrt(bx * bx + by * by)
+        lc = le[i]
+        q = cr * min(la, min(lb, lc)) / (la * lb * lc)
+        if q <= floor:
+            return q
+        if q < worst:
+            worst = q
+    return worst
+
+
+@njit(cache=True, nogil=True)
 def _place_steiner(px, py, le, k, ax, ay, bx, by):
     """The point S of polygon P's kernel where the fan's smallest angle is largest: start at the middle of the
     kernel (the polygon's bounding box clipped by each side's inner half-plane) and climb by compass search
@@ -1011,11 +1037,12 @@ def _place_steiner(px, py, le, k, ax, ay, bx, by):
             d = (last + t) & 7
             cx = sx + h * _DIR_X[d]
             cy = sy + h * _DIR_Y[d]
-            q, _ = _fan_quality(px, py, le, k, cx, cy)
             # A move must gain more than rounding: the fan's quality is flat along some directions (a ray
             # from a corner whose angle is the smallest), where a comparison of equal values would go either
             # way on inputs that differ in the last bit (a transformed copy of the mesh), and so would the point.
-            if q > best + _SEARCH_GAIN * abs(best):
+            floor = best + _SEARCH_GAIN * abs(best)
+            q = _fan_quality_over(px, py, le, k, cx, cy, floor)
+            if q > floor:
                 best = q
                 sx = cx
                 sy = cy
