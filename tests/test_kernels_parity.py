@@ -267,16 +267,16 @@ def test_steiner_quality_kernels_match_their_references():
         k = len(poly)
         le = np.linalg.norm(np.roll(poly, -1, axis=0) - poly, axis=1)
         for s in rng.uniform(poly.min(0), poly.max(0), size=(50, 2)):
-            q, _ = kernels._fan_quality(poly[:, 0].copy(), poly[:, 1].copy(), le, k, s[0], s[1])
+            q = kernels._fan_quality(poly[:, 0].copy(), poly[:, 1].copy(), le, k, s[0], s[1], -2.0)
             ref = reference_fan_quality(poly, s)
             assert q == pytest.approx(ref, rel=1e-9, abs=1e-12)
-            # the search's early-out twin: the same value over the floor, one at or under it otherwise
+            # with a floor (the search's best so far): the same value over it, one at or under it otherwise
             for floor in (-0.5, 0.5 * ref, ref - 1e-9, ref + 1e-9, 0.9):
-                q_over = kernels._fan_quality_over(poly[:, 0].copy(), poly[:, 1].copy(), le, k, s[0], s[1], floor)
+                q_floor = kernels._fan_quality(poly[:, 0].copy(), poly[:, 1].copy(), le, k, s[0], s[1], floor)
                 if q > floor:
-                    assert q_over == q
+                    assert q_floor == q
                 else:
-                    assert q_over <= floor
+                    assert q_floor <= floor
 
 
 def test_steiner_point_is_as_good_as_a_brute_force_search():

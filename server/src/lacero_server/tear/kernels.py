@@ -905,36 +905,11 @@ def _sin_min_angle(pa, pb, pc):
 
 
 @njit(cache=True, nogil=True)
-def _fan_quality(px, py, le, k, sx, sy):
+def _fan_quality(px, py, le, k, sx, sy, floor):
     """Smallest sine of the smallest angle over the fan (P_i, P_i+1, S) of polygon P (2-D, counter-clockwise,
-    side lengths le), and how many of its faces fall short of _SIN_OK; -1 if a face is not counter-clockwise."""
-    worst = 1.0
-    nbad = 0
-    for i in range(k):
-        j = i + 1 if i + 1 < k else 0
-        ax = px[i] - sx
-        ay = py[i] - sy
-        bx = px[j] - sx
-        by = py[j] - sy
-        cr = ax * by - ay * bx
-        if cr <= 0.0:
-            return -1.0, k
-        la = np.sqrt(ax * ax + ay * ay)
-        lb = np.sqrt(bx * bx + by * by)
-        lc = le[i]
-        q = cr * min(la, min(lb, lc)) / (la * lb * lc)
-        if q < _SIN_OK:
-            nbad += 1
-        if q < worst:
-            worst = q
-    return worst, nbad
-
-
-@njit(cache=True, nogil=True)
-def _fan_quality_over(px, py, le, k, sx, sy, floor):
-    """_fan_quality's smallest sine, where it is over ``floor``; as soon as a face (or a clockwise one) shows
-    that it is not, a value at or under ``floor``. For the search, which keeps only a point better than the
-    best so far, and most tries are not."""
+    side lengths le); -1 if a face is not counter-clockwise. Where it is at or under ``floor``, a value at or
+    under it, returned as soon as one face shows it: the search keeps only a point better than the best so
+    far, and most tries are not."""
     worst = 1.0
     for i in range(k):
         j = i + 1 if i + 1 < k else 0
@@ -1027,7 +1002,7 @@ def _place_steiner(px, py, le, k, ax, ay, bx, by):
         return -1.0, 0.0, 0.0  # the kernel is (nearly) a point or a segment: no room for a point
     sx = cx / (3.0 * area)
     sy = cy / (3.0 * area)
-    best, _ = _fan_quality(px, py, le, k, sx, sy)
+    best = _fan_quality(px, py, le, k, sx, sy, -2.0)
     h = 0.25 * max(xmax - xmin, ymax - ymin)
     hmin = 1e-3 * h
     last = 0
@@ -1041,7 +1016,7 @@ def _place_steiner(px, py, le, k, ax, ay, bx, by):
             # from a corner whose angle is the smallest), where a comparison of equal values would go either
             # way on inputs that differ in the last bit (a transformed copy of the mesh), and so would the point.
             floor = best + _SEARCH_GAIN * abs(best)
-            q = _fan_quality_over(px, py, le, k, cx, cy, floor)
+            q = _fan_quality(px, py, le, k, cx, cy, floor)
             if q > floor:
                 best = q
                 sx = cx
