@@ -759,3 +759,26 @@ def test_a_cap_an_earlier_step_left_is_flipped_beside_a_face_this_step_changed(c
         assert lf_changed[[0, 5]].all()  # both faces are written
     else:
         np.testing.assert_array_equal(lf_v, before)
+
+
+def test_an_apex_is_not_moved_where_a_face_at_it_would_go_flat():
+    """On spot (random strokes, seed 5, width 0) an apex move made a face of zero area: the point x moved onto
+    the edge uv while another face at x, (p, u, x), has p on the line through u and v. The move would still
+    leave fewer faces under 1 degree (the cap goes, and the flat face counts as one sliver), so it must be
+    refused outright: x stays, and no face is flat."""
+    from lacero_server.tear import kernels
+    cap = 1e-3
+    # p a hair off the line, as rounding put it there: the face does not fold, it goes flat
+    xy = {"p": (-30.0, 1e-7), "u": (0.0, 0.0), "v": (100.0, 0.0), "x": (40.0, 0.5), "C": (40.0, 60.0),
+          "N": (40.0, -60.0)}
+    tris = [("uvx", 0), ("pux", 0), ("xvC", 0), ("pxC", 0), ("pNu", 1), ("uNv", 1)]
+    loc, roots, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt = planar_local_mesh(
+        xy, ["pvC", "pNv"], tris, cap)
+    lv_glob[loc["x"]] = -1  # made by the step
+    assert all(planar_area(lv_pos[f]) > 0 for f in lf_v[:cnt[1]])
+    before = lv_pos.copy()
+    assert kernels._fix_apexes(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
+                               np.zeros((1, 3), np.int64), 0, cap) == 0
+    np.testing.assert_array_equal(lv_pos, before)
+    fa = np.flatnonzero(lf_alive[:cnt[1]])
+    assert min(reference_min_angle_sine(*lv_pos[f]) for f in lf_v[fa]) > 1e-6

@@ -864,6 +864,7 @@ def _improve_angles(lv_pos, lf_v, lf_alive, lf_root, lf_bary, lf_changed, cnt, c
 # the gap would sit next to the planes the next step cuts along.
 
 _SIN_1DEG = 0.01745240643728351  # sin(1 degree): a face whose smallest angle has a smaller sine is a sliver
+_SIN_FLAT = 1e-6  # a face whose smallest angle has a smaller sine is as good as flat: no pass may make one
 _SIN_OK = _SIN_1DEG * (1.0 + 1e-6)  # what a fan's faces must reach to count as no sliver
 _SIN_GOOD = 0.05233595624294383  # sin(3 degrees): a cavity whose fan reaches this is not grown further
 _SIN_FIX = 0.05233595624294383  # sin(3 degrees): a width-0 tear refits its faces thinner than this
@@ -1764,8 +1765,10 @@ def _fix_apexes(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_ch
             h2 = inc[j]
             if h2 == ff:
                 continue
-            if _cross_dot(lv_pos[lf_v[h2, 0]], lv_pos[lf_v[h2, 1]], lv_pos[lf_v[h2, 2]], nrm[j]) <= 0.0:
-                ok = False  # the move would fold the face over
+            if _cross_dot(lv_pos[lf_v[h2, 0]], lv_pos[lf_v[h2, 1]], lv_pos[lf_v[h2, 2]], nrm[j]) <= 0.0 or \
+                    _sin_min_angle(_pt(lv_pos, lf_v[h2, 0]), _pt(lv_pos, lf_v[h2, 1]),
+                                   _pt(lv_pos, lf_v[h2, 2])) < _SIN_FLAT:
+                ok = False  # the move would fold the face over, or flatten it (a corner also on uv)
                 break
             after += _thin_score(_pt(lv_pos, lf_v[h2, 0]), _pt(lv_pos, lf_v[h2, 1]), _pt(lv_pos, lf_v[h2, 2]),
                                  _SIN_1DEG)
