@@ -370,6 +370,27 @@ def _walk_chord(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_ch
     Returns 0 on success, 1 if the walk gave up (a defect: that part of the chord is left uncut), or a
     negative code if a buffer is full.
     """
+    # The chord's ends were snapped onto vertices up to a snap off the plane: walk the plane through both ends
+    # that is nearest the piece's (its normal tilted in the plane of n and q - p), or the walk can find no edge
+    # ahead of an end that lies off the plane.
+    ex = lv_pos[q, 0] - lv_pos[p, 0]
+    ey = lv_pos[q, 1] - lv_pos[p, 1]
+    ez = lv_pos[q, 2] - lv_pos[p, 2]
+    ee = ex * ex + ey * ey + ez * ez
+    c = (plane[0] * ex + plane[1] * ey + plane[2] * ez) / ee if ee > 0.0 else 0.0
+    n0 = plane[0] - c * ex
+    n1 = plane[1] - c * ey
+    n2 = plane[2] - c * ez
+    ln = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+    if ln <= 0.5:  # the chord far from the plane's direction: keep the plane
+        n0 = plane[0]
+        n1 = plane[1]
+        n2 = plane[2]
+        ln = 1.0
+    n0 /= ln
+    n1 /= ln
+    n2 /= ln
+    nd = n0 * lv_pos[p, 0] + n1 * lv_pos[p, 1] + n2 * lv_pos[p, 2]
     cur = p
     for _ in range(_MAX_WALK):
         if cur == q:
@@ -392,8 +413,8 @@ def _walk_chord(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_ch
             ic, u, w = _opposite(lf_v, f, cur)
             if ic < 0:
                 continue
-            su = plane[0] * lv_pos[u, 0] + plane[1] * lv_pos[u, 1] + plane[2] * lv_pos[u, 2] - plane[3]
-            sw = plane[0] * lv_pos[w, 0] + plane[1] * lv_pos[w, 1] + plane[2] * lv_pos[w, 2] - plane[3]
+            su = n0 * lv_pos[u, 0] + n1 * lv_pos[u, 1] + n2 * lv_pos[u, 2] - nd
+            sw = n0 * lv_pos[w, 0] + n1 * lv_pos[w, 1] + n2 * lv_pos[w, 2] - nd
             if su * sw > 0.0:
                 continue
             if su == sw:
