@@ -273,15 +273,17 @@ def test_random_strokes_over_many_seeds_keep_every_invariant(width):
 
 @pytest.mark.parametrize("name", ["bunny_3365.obj", "spot.obj"])
 def test_random_strokes_on_the_shared_models_tear_every_chord(name):
-    """Six random strokes in 2 mm steps on a shared model, with a 2 mm gap, over seven seeds. Every chord is
+    """Six random strokes in 2 mm steps on a shared model, with a 2 mm gap, over nine seeds. Every chord is
     cut: a chord's ends snap onto vertices up to a snap off the piece's plane, and the walk between them used
     to follow that plane, found no edge ahead of an end lying off it and gave up (1, 1, 1 and 3 such defects
-    on the bunny with seeds 0, 4, 5 and 6). It now walks the plane through both ends. Faces afloat: none.
-    Faces under 1 degree are not asked about here: random strokes over these meshes still leave some (47 on
-    the bunny over these seeds), which is the issue's open point."""
+    on the bunny with seeds 0, 4, 5 and 6). It now walks the plane through both ends. No face is left afloat:
+    on the bunny with seed 8, a long thin face kept beside the gap lost both neighbours and had the tissue's
+    boundary on its third side, beyond the faces plan_step keeps; it is a shred now that such an edge is
+    checked among all the faces queried. Faces under 1 degree are not asked about here: random strokes over
+    these meshes still leave some (47 on the bunny over ten seeds), which is the issue's open point."""
     tm = trimesh.load(shared_model(name), process=False)
     pos, faces = np.asarray(tm.vertices, float), np.asarray(tm.faces)
-    for seed in range(7):
+    for seed in range(9):
         mesh, engine, _, _ = random_strokes(lambda: (pos, faces), np.random.default_rng(seed), 0.002)
         assert engine.defects == 0, f"seed {seed}"
         assert_valid(mesh, pos, faces, new_slivers=len(faces))

@@ -2770,15 +2770,35 @@ def _all_faces_local(lv_pos, lv_glob, v, planes, boxes, nboxes, lo, hi, near):
 
 
 @njit(cache=True, nogil=True)
-def _remove_shreds(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, gone, ngone, planes, boxes, nboxes, lo, hi,
-                   near):
+def _open_among(vertex_pos, face_vert, queried, lo, hi, ga, gb):
+    """Whether the input edge {ga, gb} has at most one face: both ends lie in the query box, so every face at
+    them is among the ``queried`` faces (all that met the box, before plan_step kept those near the planes)."""
+    if ga < 0 or gb < 0:
+        return False
+    for k in range(3):
+        if vertex_pos[ga, k] < lo[k] or vertex_pos[ga, k] > hi[k] or vertex_pos[gb, k] < lo[k] \
+                or vertex_pos[gb, k] > hi[k]:
+            return False
+    n = 0
+    for r in range(queried.shape[0]):
+        f = queried[r]
+        a = face_vert[f, 0] == ga or face_vert[f, 1] == ga or face_vert[f, 2] == ga
+        if a and (face_vert[f, 0] == gb or face_vert[f, 1] == gb or face_vert[f, 2] == gb):
+            n += 1
+    return n <= 1
+
+
+@njit(cache=True, nogil=True)
+def _remove_shreds(vertex_pos, face_vert, queried, lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, gone, ngone,
+                   planes, boxes, nboxes, lo, hi, near):
     """Remove every face the gap left with no neighbour. Where the tissue's surface lies within the plane snap
     of a box side, a face beside the boundary can be judged outside the gap while its neighbours are judged
     inside (now or by an earlier step); it would float in the hole. Such a shred goes with the gap.
 
     A shred is an alive face with a face of ``gone[:ngone]`` (the faces this gap removed) across one of its
     edges and no alive face across any: each of its other edges has a removed face across it, or none at all
-    where every face at the edge's ends is known to be local (:func:`_all_faces_local`). Only faces with
+    where every face at the edge's ends is known to be local (:func:`_all_faces_local`), or where the input
+    has no other face at that edge (:func:`_open_among`). Only faces with
     two corners at removed faces are looked at, and only faces at an edge's end are searched for its partner."""
     if ngone == 0:
         return
@@ -2811,7 +2831,8 @@ def _remove_shreds(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, gone, ngone
             if across:
                 lost = True
             elif not (_all_faces_local(lv_pos, lv_glob, u, planes, boxes, nboxes, lo, hi, near)
-                      and _all_faces_local(lv_pos, lv_glob, v, planes, boxes, nboxes, lo, hi, near)):
+                      and _all_faces_local(lv_pos, lv_glob, v, planes, boxes, nboxes, lo, hi, near)) \
+                    and not _open_among(vertex_pos, face_vert, queried, lo, hi, lv_glob[u], lv_glob[v]):
                 shred = False
                 break
         if shred and lost:
@@ -2937,6 +2958,7 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
         if hit:
             keep[nk] = f
             nk += 1
+    queried = cand
     cand = keep[:nk]
     nc = cand.shape[0]
     lvc = 3 * nc + out_vpos.shape[0]
@@ -3031,8 +3053,8 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
                     gone[ngone] = f
                     ngone += 1
                     break
-        _remove_shreds(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, gone, ngone, planes, boxes, nboxes, lo, hi,
-                       near)
+        _remove_shreds(vertex_pos, face_vert, queried, lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, gone, ngone,
+                       planes, boxes, nboxes, lo, hi, near)
         # Steiner points after the removal (cavities are made of faces that stay), and only under 1 degree:
         # points beside the gap lie next to the planes the next step cuts along. Caps under 3 degrees are split
         # too: a face the step leaves at a few degrees beside the gap is cut by the next box's sides or cap
