@@ -701,7 +701,7 @@ def test_a_face_the_cut_runs_around_stays_attached_across_its_longest_cut_edge()
         cut[:len(cut_edges)] = [[loc[u], loc[v], 0] for u, v in cut_edges]
         ncut = np.array([len(cut_edges)], np.int64)
         kernels._keep_faces_attached(lv_pos, lv_glob, lf_v, lf_alive, cnt, cut, ncut, np.array([[0.0, 1.0, 0.0, 0.0]]),
-                                     np.full(3, -1.0), np.full(3, 1.0), 0.1)
+                                     np.zeros((0, 5)), np.full(3, -1.0), np.full(3, 1.0), 0.1)
         names = {i: g for g, i in loc.items()}
         return sorted("".join(sorted(names[u] + names[v])) for u, v in cut[:ncut[0], :2])
 

@@ -1454,6 +1454,21 @@ def _cap_flip_partner(lf_v, lf_alive, lf_root, lf_changed, nlf, cut, ncut, h, xv
 
 
 @njit(cache=True, nogil=True)
+def _score_faces(lv_pos, lf_v, fs, n, sin_fix, n0):
+    """The _thin_score total and the smallest sine of the smallest angle over faces ``fs[:n]`` that have a
+    vertex made since the local mesh had ``n0`` vertices (all of them for n0 = 0), for a try's undo test."""
+    total = 0
+    worst = 1.0
+    for j in range(n):
+        g = fs[j]
+        if lf_v[g, 0] >= n0 or lf_v[g, 1] >= n0 or lf_v[g, 2] >= n0:
+            q = _sin_min_angle(_pt(lv_pos, lf_v[g, 0]), _pt(lv_pos, lf_v[g, 1]), _pt(lv_pos, lf_v[g, 2]))
+            total += _thin_weight(q, sin_fix)
+            worst = min(worst, q)
+    return total, worst
+
+
+@njit(cache=True, nogil=True)
 def _try_cap(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut, u, v, t,
              sin_fix, fs, nfs, before, pre, inc, sv, sv_bary):
     """Split edge uv at t, then flip the edges opposite the new vertex where that raises the smallest angle (as
@@ -1524,13 +1539,7 @@ def _try_cap(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_chang
             fresh = False
         if not flipped:
             break
-    after = 0
-    worst = 1.0
-    for j in range(m):
-        g = inc[j]
-        q = _sin_min_angle(_pt(lv_pos, lf_v[g, 0]), _pt(lv_pos, lf_v[g, 1]), _pt(lv_pos, lf_v[g, 2]))
-        after += _thin_weight(q, sin_fix)
-        worst = min(worst, q)
+    after, worst = _score_faces(lv_pos, lf_v, inc, m, sin_fix, 0)
     return after - before, worst, after == 0, nsv
 
 
@@ -1983,14 +1992,7 @@ def _try_rungs(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_cha
                 break
         if not flipped:
             break
-    after = 0
-    worst = 1.0
-    for j in range(nrf):
-        g = rf[j]
-        if _has_new(lf_v, g, n0):
-            q = _sin_min_angle(_pt(lv_pos, lf_v[g, 0]), _pt(lv_pos, lf_v[g, 1]), _pt(lv_pos, lf_v[g, 2]))
-            after += _thin_weight(q, _SIN_1DEG)
-            worst = min(worst, q)
+    after, worst = _score_faces(lv_pos, lf_v, rf, nrf, _SIN_1DEG, n0)
     return after - before, worst, after == 0
 
 
@@ -2858,14 +2860,13 @@ def _on_slab_side(lv_pos, lf_v, f, box, tol):
 
 
 @njit(cache=True, nogil=True)
-def _keep_faces_attached(lv_pos, lv_glob, lf_v, lf_alive, cnt, cut, ncut_box, planes, lo, hi, near):
+def _keep_faces_attached(lv_pos, lv_glob, lf_v, lf_alive, cnt, cut, ncut_box, planes, boxes, lo, hi, near):
     """A straight cut frees no face: a face that it would cut on every side with a face across (the others are
     the tissue's boundary, an earlier tear along the same line, say) is one whose corners all snapped onto
     the cut, which then ran along its edges: a face lying in the plane, or one beside an old tear. It would come
     off as a fragment the blade never freed. It stays on the side of the face across its longest cut edge: that
     edge is taken off the cut."""
     nlf = cnt[1]
-    boxes = np.zeros((0, 5))
     on_cut = np.zeros(cnt[0], np.bool_)
     for k in range(ncut_box[0]):
         on_cut[cut[k, 0]] = True
@@ -3012,7 +3013,7 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
         defects += r
 
     if nboxes == 0:
-        _keep_faces_attached(lv_pos, lv_glob, lf_v, lf_alive, cnt, cut, ncut_box, planes, lo, hi, near)
+        _keep_faces_attached(lv_pos, lv_glob, lf_v, lf_alive, cnt, cut, ncut_box, planes, boxes, lo, hi, near)
     _improve_angles(lv_pos, lf_v, lf_alive, lf_root, lf_bary, lf_changed, cnt, cut, ncut_box[0], 4)
     nlip_box = np.zeros(1, np.int64)
     if nboxes == 0:
