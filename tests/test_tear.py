@@ -244,6 +244,26 @@ def new_slivers(mesh, pos, faces) -> int:
     return sliver_count(*live(mesh)) - sliver_count(pos, faces)
 
 
+def shreds_afloat(mesh, results, faces_in, snap) -> int:
+    """Faces afloat (no edge shared) beyond the input's, less the fragments a width-0 cut freed: a fragment has a
+    corner more than two snaps off the plane of the step that wrote it (the cut went through its old face). A
+    face lying in that plane, cut on every side by snapping, is a shred and counts."""
+    p, f = live(mesh)
+    e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    _, inverse, count = np.unique(e, axis=0, return_inverse=True, return_counts=True)
+    alive = np.flatnonzero(mesh.face_alive[: mesh.face_high])
+    isolated = set(alive[(count[inverse.reshape(-1, 3)] == 1).all(axis=1)].tolist())
+    n = len(isolated) - isolated_face_count(faces_in)
+    for r in reversed(results):  # the last step that wrote a slot wrote the face there now
+        for fid in r.record.face_ids.tolist():
+            if fid in isolated:
+                isolated.discard(fid)
+                plane = r.plane
+                if np.abs(mesh.vertex_pos[mesh.face_vert[fid]] @ plane[:3] - plane[3]).max() > 2.0 * snap:
+                    n -= 1
+    return n
+
+
 @pytest.mark.parametrize("width", [0.0, 0.002])
 def test_random_strokes_over_many_seeds_keep_every_invariant(width):
     """Six random strokes on each generated mesh, over eight seeds. No new face under 1 degree either: before
@@ -251,18 +271,24 @@ def test_random_strokes_over_many_seeds_keep_every_invariant(width):
     creased box and 4 on the thin plate at width 0.002 (1, 1, 2 at width 0). All are listed when one is back.
     No face is left afloat either. Before shreds were removed with the gap, the thin plate kept one in a 2 mm
     gap (seed 104). At width 0, a face whose corners all snapped onto the cut was cut off on every side (seed
-    105), before such a face was kept attached across one edge. Crossing strokes can free a true fragment (three
-    on the thin plate with seed 259); these seeds have none."""
+    105), before such a face was kept attached across one edge. A cut can free a true fragment, a face it
+    crosses that hung by the one edge the cut severs (the thin plate with seed 105 at width 0, since points on
+    straight lips are dropped), or one crossing strokes cut out (three on the thin plate with seed 259): these
+    are told apart by a corner off the cut's plane."""
     left = {}
     afloat = {}
     for seed in range(100, 108):
         rng = np.random.default_rng(seed)
         for name, mesh_fn in RANDOM_MESHES.items():
-            mesh, engine, pos, faces = random_strokes(mesh_fn, rng, width)
+            results = []
+            mesh, engine, pos, faces = random_strokes(mesh_fn, rng, width, results=results)
             assert_valid(mesh, pos, faces, new_slivers=len(faces))  # every sliver is listed below
             if width == 0.0:
                 assert_original_vertices_unmoved(mesh, pos)
-            if (n := isolated_face_count(live(mesh)[1]) - isolated_face_count(faces)) > 0:
+                n = shreds_afloat(mesh, results, faces, engine.tol.snap_cap)
+            else:
+                n = isolated_face_count(live(mesh)[1]) - isolated_face_count(faces)
+            if n > 0:
                 afloat[(name, seed)] = n
             assert engine.defects == 0
             if (n := new_slivers(mesh, pos, faces)) > 0:
@@ -566,12 +592,15 @@ def test_no_new_slivers_where_snapping_cannot_reach():
 def test_shared_models_tear_cleanly(name, x_frac, width):
     pos, faces, samples = shared_stroke(name, x_frac)
     # the input's corner positions as an attribute: interpolated with the faces' barycentric coordinates, they
-    # must give the corners' positions back (Steiner points included), and every coordinate lies in [0, 1]
+    # must give the corners' positions back (Steiner points included, and the corners of faces rewired where a
+    # point was dropped off a straight lip, which may lie outside their root), and a vertex the step made lies
+    # in its root: its coordinates are in [0, 1]
     mesh, engine, records = tear(pos, faces, samples, width=width, corner_attr={"xyz": pos[faces]})
     live_faces = mesh.alive_faces()
     assert np.allclose(mesh.corner_attr["xyz"][live_faces], mesh.vertex_pos[mesh.face_vert[live_faces]],
                        rtol=0, atol=1e-12 * engine.tol.extent)
-    bary = np.concatenate([r.face_bary for r in records if len(r.face_bary)])
+    made = [r.face_bary[r.face_vert >= r.vertex_ids[0]] for r in records if len(r.vertex_ids)]
+    bary = np.concatenate(made)
     assert bary.min() >= -1e-12 and bary.max() <= 1 + 1e-12
     # At width 0.004 a face under 1 degree was left on either bunny until caps were split (see kernels.py): it
     # is cut from a face of 2 degrees an earlier step left beside the gap, a few snap caps from that face's long

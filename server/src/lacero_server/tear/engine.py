@@ -124,6 +124,9 @@ class TearEngine:
         # stroke, arc length along the stroke); later chunks win for a vertex torn again
         self._lips: list[tuple[np.ndarray, np.ndarray, int, np.ndarray]] = []
         self.defects = 0
+        # vertex slots from here on are the tears' own; the input face each face slot was cut from
+        self._first_new = mesh.vertex_count
+        self._origin = np.arange(mesh.face_capacity, dtype=np.int32)
         #: extra reach of grid queries: how far vertices may have moved since their faces were entered
         self.grid_slack = 0.0
 
@@ -200,6 +203,7 @@ class TearEngine:
             kernels.plan_step(m.vertex_pos, m.face_vert, cand, pieces.planes, pieces.cons, pieces.ncons,
                               pieces.boxes, pieces.box_cons, pieces.nbox_cons, len(pieces.boxes), pieces.lo,
                               pieces.hi, tol.snap_base, tol.snap_rel, tol.snap_cap, tol.plane, self._vmap,
+                              self._origin, self._first_new,
                               self._out_vpos[:need], self._out_fvert[: 4 * need], self._out_froot[: 4 * need],
                               self._out_fbary[: 4 * need], self._out_removed[: 4 * need],
                               self._out_lip_v[: 2 * need], self._out_lip_dir[: 2 * need], self._counts)
@@ -228,7 +232,13 @@ class TearEngine:
             face_bary=self._out_fbary[:nout].copy(),
         )
         fids = record.face_ids
+        origin = self._origin[froot]
         m.apply(record)
+        if len(self._origin) < m.face_capacity:
+            grown = np.arange(m.face_capacity, dtype=np.int32)
+            grown[: len(self._origin)] = self._origin
+            self._origin = grown
+        self._origin[fids] = origin
         self.grid.insert(m.vertex_pos, m.face_vert, m.face_alive, fids)
         lip_slots, lip_dirs = _NO_LIPS
         if nlip:

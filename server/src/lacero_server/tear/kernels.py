@@ -2305,6 +2305,344 @@ def _split_fans(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, cut, ncut, pla
 
 
 # ----------------------------------------------------------------------------------------------------------
+# Straight lips: points that only split a straight stretch of the tear's edge are dropped.
+#
+# A stroke torn in small steps leaves a point on each lip where one step ended and the next began (the tip of
+# a width-0 tear, the mitred ends of a gap's boxes), and a crossing of an edge that an earlier step made inside
+# an input face. Along a straight stroke these points lie on a straight lip. Faces fanned to them from the one
+# vertex across a narrow piece grow thinner with every step, down to slivers no flip or Steiner point mends,
+# because every point on the lip must keep a face. Such a point is dropped: its faces are replaced by the best
+# triangulation of the polygon around it. It must not be a vertex of the tissue as the engine got it, its
+# faces must all come from one input face and lie in one plane, and it must lie on the straight line between
+# its two neighbours along the lip. The new faces' corners lie in the plane of their root, within that input
+# face, possibly outside the root itself.
+
+_MAX_LINK = 24  # most faces around a point the pass drops
+_BARY_IN = 1e-9  # how far outside its root (in barycentric terms) a corner this step made may lie
+
+
+@njit(cache=True, nogil=True)
+def _best_triangulation(px, py, m, tri):
+    """The triangulation of polygon P (2-D, counter-clockwise, m corners) whose smallest angle is largest, by
+    dynamic programming over its diagonals. Writes its m - 2 faces to ``tri`` as corner indices and returns the
+    sine of that angle; -1 when no triangulation has every face counter-clockwise and not flat. (Faces that are
+    all counter-clockwise tile the polygon exactly: their winding numbers add up to the polygon's.)"""
+    best = np.full((m, m), -1.0)
+    arg = np.full((m, m), -1, np.int64)
+    for i in range(m - 1):
+        best[i, i + 1] = 2.0
+    for span in range(2, m):
+        for i in range(m - span):
+            j = i + span
+            for k in range(i + 1, j):
+                q = min(best[i, k], best[k, j])
+                if q <= best[i, j]:
+                    continue
+                ax = px[k] - px[i]
+                ay = py[k] - py[i]
+                bx = px[j] - px[i]
+                by = py[j] - py[i]
+                cr = ax * by - ay * bx
+                if cr <= 0.0:
+                    continue
+                cx = px[j] - px[k]
+                cy = py[j] - py[k]
+                la = np.sqrt(ax * ax + ay * ay)
+                lb = np.sqrt(bx * bx + by * by)
+                lc = np.sqrt(cx * cx + cy * cy)
+                t = cr * min(la, min(lb, lc)) / (la * lb * lc)
+                if t <= _SIN_FLAT:
+                    continue
+                q = min(q, t)
+                if q > best[i, j]:
+                    best[i, j] = q
+                    arg[i, j] = k
+    if arg[0, m - 1] < 0:
+        return -1.0
+    # read the faces back off the table
+    stack = np.empty((m, 2), np.int64)
+    stack[0, 0] = 0
+    stack[0, 1] = m - 1
+    ns = 1
+    nt = 0
+    while ns > 0:
+        ns -= 1
+        i = stack[ns, 0]
+        j = stack[ns, 1]
+        if j - i < 2:
+            continue
+        k = arg[i, j]
+        tri[nt, 0] = i
+        tri[nt, 1] = k
+        tri[nt, 2] = j
+        nt += 1
+        stack[ns, 0] = i
+        stack[ns, 1] = k
+        stack[ns + 1, 0] = k
+        stack[ns + 1, 1] = j
+        ns += 2
+    return best[0, m - 1]
+
+
+@njit(cache=True, nogil=True)
+def _lip_fan(lf_v, lf_alive, start, vf, v, fan, link):
+    """The faces around local vertex v in order, when they make one open fan (v on the tissue's boundary): the
+    faces go to ``fan`` and the polygon around v to ``link`` (the fan's first face's next corner after v, then
+    every face's last corner). Returns the number of faces; 0 when they are not one open fan or too many."""
+    nf = 0
+    for r in range(start[v], start[v + 1]):
+        h = vf[r]
+        if lf_alive[h]:
+            if nf >= _MAX_LINK:
+                return 0
+            fan[nf] = h
+            nf += 1
+    if nf < 2:
+        return 0
+    # the first face: its corner after v is no face's corner before v
+    first = -1
+    for i in range(nf):
+        c, a, b = _opposite(lf_v, fan[i], v)
+        starts = True
+        for j in range(nf):
+            if j != i:
+                c2, a2, b2 = _opposite(lf_v, fan[j], v)
+                if b2 == a:
+                    starts = False
+                    break
+        if starts:
+            if first >= 0:
+                return 0  # more than one fan
+            first = i
+    if first < 0:
+        return 0  # a closed fan: v is inside the tissue
+    h = fan[first]
+    fan[first] = fan[0]
+    fan[0] = h
+    c, a, b = _opposite(lf_v, fan[0], v)
+    link[0] = a
+    link[1] = b
+    for i in range(1, nf):
+        found = -1
+        for j in range(i, nf):
+            c2, a2, b2 = _opposite(lf_v, fan[j], v)
+            if a2 == link[i]:
+                found = j
+                break
+        if found < 0:
+            return 0
+        h = fan[found]
+        fan[found] = fan[i]
+        fan[i] = h
+        c2, a2, b2 = _opposite(lf_v, fan[i], v)
+        link[i + 1] = b2
+    if link[nf] == link[0]:
+        return 0
+    return nf
+
+
+@njit(cache=True, nogil=True)
+def _faces_on_edge(lf_v, lf_alive, nlf, a, b):
+    n = 0
+    for f in range(nlf):
+        if lf_alive[f] and _face_edge_slot(lf_v, f, a, b) >= 0:
+            n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
+              lf_changed, cnt, nf_before, v, fan, nf, link, straight):
+    """Drop local vertex v, whose open fan ``fan[:nf]`` has the polygon ``link[:nf + 1]`` around it, when its
+    faces come from one input face and lie in one plane, v lies on the straight line between the polygon's ends,
+    and the polygon's best triangulation has no smaller angle than the fan (or none under 3 degrees). Returns
+    whether it did."""
+    origin = face_origin[cand[lf_root[fan[0]]]]
+    for i in range(1, nf):
+        if face_origin[cand[lf_root[fan[i]]]] != origin:
+            return False
+    pv = _pt(lv_pos, v)
+    p0 = _pt(lv_pos, link[0])
+    p1 = _pt(lv_pos, link[nf])
+    d, t = _point_segment_dist(pv, p0, p1)
+    if d > straight or t <= 0.0 or t >= 1.0:
+        return False
+    # the fan's plane and its smallest angle
+    nx = 0.0
+    ny = 0.0
+    nz = 0.0
+    q_old = 1.0
+    for i in range(nf):
+        pa = _pt(lv_pos, link[i])
+        pb = _pt(lv_pos, link[i + 1])
+        cr = _cross(pv, pa, pb)
+        nx += cr[0]
+        ny += cr[1]
+        nz += cr[2]
+        q_old = min(q_old, _sin_min_angle(pv, pa, pb))
+    ln = np.sqrt(nx * nx + ny * ny + nz * nz)
+    if ln <= 0.0:
+        return False
+    nx /= ln
+    ny /= ln
+    nz /= ln
+    ex = p0[0] - pv[0]
+    ey = p0[1] - pv[1]
+    ez = p0[2] - pv[2]
+    le = np.sqrt(ex * ex + ey * ey + ez * ez)
+    ex /= le
+    ey /= le
+    ez /= le
+    fx = ny * ez - nz * ey
+    fy = nz * ex - nx * ez
+    fz = nx * ey - ny * ex
+    m = nf + 1
+    px = np.empty(m)
+    py = np.empty(m)
+    for i in range(m):
+        x = lv_pos[link[i], 0] - pv[0]
+        y = lv_pos[link[i], 1] - pv[1]
+        z = lv_pos[link[i], 2] - pv[2]
+        if abs(x * nx + y * ny + z * nz) > straight:
+            return False
+        px[i] = x * ex + y * ey + z * ez
+        py[i] = x * fx + y * fy + z * fz
+    tri = np.empty((m - 2, 3), np.int64)
+    q_new = _best_triangulation(px, py, m, tri)
+    if q_new < min(q_old, _SIN_GOOD):
+        return False
+    # no new edge may exist already (the polygon's closing edge, or a diagonal)
+    nlf = cnt[1]
+    for k in range(m - 2):
+        for e in range(3):
+            i = tri[k, e]
+            j = tri[k, (e + 1) % 3]
+            if j - i != 1 and _has_edge(lf_v, lf_alive, nlf, link[i], link[j]):
+                return False
+    if nlf + m - 2 > lf_v.shape[0]:
+        return False
+    if m == 3 and _faces_on_edge(lf_v, lf_alive, nlf, link[0], link[1]) < 2 \
+            and _faces_on_edge(lf_v, lf_alive, nlf, link[1], link[2]) < 2:
+        return False  # the one face left would have no neighbour (a fragment the tear cut out stays as it is)
+    # nor may an end of the polygon keep one face where it had more: that face would hang by one edge, and the
+    # next cut near it would cut it off
+    for end in (0, m - 1):
+        x = link[end]
+        before = 0
+        for f in range(nlf):
+            if lf_alive[f] and (lf_v[f, 0] == x or lf_v[f, 1] == x or lf_v[f, 2] == x):
+                before += 1
+        after = before - (1 if end == 0 else 1)  # the fan's first (last) face is the only one at link[0] (link[m - 1])
+        for k in range(m - 2):
+            if tri[k, 0] == end or tri[k, 1] == end or tri[k, 2] == end:
+                after += 1
+        if after < 2 and after < before:
+            return False
+    # a vertex this step made must keep a face the drops did not make: the record lists such faces first, and a
+    # new vertex's first face is the one whose root it is interpolated in (by the particle map, for one)
+    for i in range(m):
+        x = link[i]
+        if lv_glob[x] >= 0:
+            continue
+        kept = False
+        for f in range(nf_before):
+            if lf_alive[f] and (lf_v[f, 0] == x or lf_v[f, 1] == x or lf_v[f, 2] == x):
+                inside_fan = False
+                for j in range(nf):
+                    if fan[j] == f:
+                        inside_fan = True
+                        break
+                if not inside_fan:
+                    kept = True
+                    break
+        if not kept:
+            return False
+    # each new face takes the root (among the fan's) its corners lie least far outside of; corners this step
+    # made must lie in it
+    bary = np.empty(3)
+    troot = np.empty(m - 2, np.int64)
+    for k in range(m - 2):
+        best_r = -1
+        best_out = np.inf
+        for i in range(nf):
+            r = lf_root[fan[i]]
+            g = cand[r]
+            pa = vertex_pos[face_vert[g, 0]]
+            pb = vertex_pos[face_vert[g, 1]]
+            pc = vertex_pos[face_vert[g, 2]]
+            worst = 0.0
+            for e in range(3):
+                x = link[tri[k, e]]
+                if not _barycentric(lv_pos[x], pa, pb, pc, bary):
+                    worst = np.inf
+                    break
+                out = max(-bary[0], max(-bary[1], -bary[2]))
+                if lv_glob[x] < 0 and out > _BARY_IN:
+                    worst = np.inf
+                    break
+                worst = max(worst, out)
+            if worst < best_out:
+                best_out = worst
+                best_r = i
+        if best_r < 0:
+            return False
+        troot[k] = fan[best_r]
+    for i in range(nf):
+        lf_alive[fan[i]] = False
+        lf_changed[fan[i]] = True
+    for k in range(m - 2):
+        g = _new_face(lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, troot[k], link[tri[k, 0]],
+                      link[tri[k, 1]], link[tri[k, 2]])
+        r = cand[lf_root[g]]
+        pa = vertex_pos[face_vert[r, 0]]
+        pb = vertex_pos[face_vert[r, 1]]
+        pc = vertex_pos[face_vert[r, 2]]
+        for e in range(3):
+            _barycentric(lv_pos[lf_v[g, e]], pa, pb, pc, bary)
+            for c in range(3):
+                lf_bary[g, e, c] = bary[c]
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _drop_straight_points(vertex_pos, face_vert, cand, face_origin, first_new, lv_pos, lv_glob, lf_v, lf_alive,
+                          lf_root, lf_tag, lf_bary, lf_changed, cnt, planes, boxes, nboxes, lo, hi, near, straight):
+    """Drop every point that only splits a straight stretch of a lip (see above), among the vertices of the
+    faces this step changed. Vertices of the tissue as the engine got it (slots under ``first_new``) stay."""
+    fan = np.empty(_MAX_LINK, np.int64)
+    link = np.empty(_MAX_LINK + 1, np.int64)
+    nf_before = cnt[1]  # faces from here on are the drops' own
+    for _round in range(4):
+        nlv = cnt[0]
+        start, vf = _vertex_faces(lf_v, lf_alive, nlv, cnt[1])
+        touched = np.zeros(nlv, np.bool_)
+        for f in range(cnt[1]):
+            if lf_alive[f] and lf_changed[f]:
+                for i in range(3):
+                    touched[lf_v[f, i]] = True
+        stale = np.zeros(nlv, np.bool_)
+        dropped = False
+        for v in range(nlv):
+            if not touched[v] or stale[v]:
+                continue
+            if 0 <= lv_glob[v] < first_new:
+                continue
+            if not _all_faces_local(lv_pos, lv_glob, v, planes, boxes, nboxes, lo, hi, near):
+                continue
+            nf = _lip_fan(lf_v, lf_alive, start, vf, v, fan, link)
+            if nf == 0:
+                continue
+            if _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag,
+                         lf_bary, lf_changed, cnt, nf_before, v, fan, nf, link, straight):
+                dropped = True
+                stale[v] = True
+                for i in range(nf + 1):
+                    stale[link[i]] = True
+        if not dropped:
+            return
+
+
+# ----------------------------------------------------------------------------------------------------------
 # The step.
 
 
@@ -2910,7 +3248,7 @@ def _keep_faces_attached(lv_pos, lv_glob, lf_v, lf_alive, cnt, cut, ncut_box, pl
 
 @njit(cache=True, nogil=True)
 def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons, nbox_cons, nboxes, lo, hi,
-              snap_base, snap_rel, snap_cap, snap_plane, vmap,
+              snap_base, snap_rel, snap_cap, snap_plane, vmap, face_origin, first_new,
               out_vpos, out_fvert, out_froot, out_fbary, out_removed, out_lip_v, out_lip_dir, counts):
     """Plan one tear step on the candidate faces ``cand`` (alive face slots).
 
@@ -2925,6 +3263,8 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
         lo, hi: float64 (3,) the box the candidates were queried with: every alive face that meets it is in
             ``cand``.
         vmap: int32 (V,) scratch, all -1 on entry and on return.
+        face_origin: int32 (F,) the input face each face slot was cut from (see :func:`_drop_straight_points`).
+        first_new: vertex slots from here on were made by tears; those under it are never dropped.
         out_*: output buffers, sized by the caller for this step (the local mesh is sized like them, so
             oversized buffers cost time). New vertices are referred to as -(k + 1) in ``out_fvert``.
         counts: int64 (N_COUNTS,) filled with the counts and the status.
@@ -3068,6 +3408,10 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
             counts[STATUS] = r
             return
 
+    _drop_straight_points(vertex_pos, face_vert, cand, face_origin, first_new, lv_pos, lv_glob, lf_v, lf_alive,
+                          lf_root, lf_tag, lf_bary, lf_changed, cnt, planes, boxes, nboxes, lo, hi, near,
+                          0.1 * snap_base)
+
     # Emit. New local vertices get output numbers in creation order; only referenced ones are kept.
     nlv = cnt[0]
     used = np.zeros(nlv, np.bool_)
@@ -3105,9 +3449,13 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
                 out_fbary[nout, i, k] = lf_bary[f, i, k]
         out_froot[nout] = cand[lf_root[f]]
         nout += 1
-    nlip = nlip_box[0]
-    for k in range(nlip):
-        out_lip_v[k] = out_id[out_lip_v[k]]
+    nlip = 0
+    for k in range(nlip_box[0]):  # a lip point dropped since (see _drop_straight_points) is no lip
+        if used[out_lip_v[k]]:
+            out_lip_v[nlip] = out_id[out_lip_v[k]]
+            for m in range(3):
+                out_lip_dir[nlip, m] = out_lip_dir[k, m]
+            nlip += 1
     counts[N_NEW_VERTICES] = nnew
     counts[N_FACES_OUT] = nout
     counts[N_REMOVED] = nrem
