@@ -148,7 +148,7 @@ def planar_area(t):
     return 0.5 * np.cross(t[1] - t[0], t[2] - t[0])[2]
 
 
-def planar_local_mesh(xy, roots, tris, cap, changed=(0,)):
+def planar_local_mesh(xy, roots, tris, cap, changed=(0,), nv=16, nf=16):
     """A local mesh in z = 0 for the quality kernels: vertices ``xy`` (name -> coordinates in snap caps, in
     order), ``roots`` (corner-name triples of the root faces) and ``tris`` ((corner names, root index)), a face
     changed when its root is in ``changed``, every corner's barycentric coordinates those of its position in its
@@ -157,7 +157,6 @@ def planar_local_mesh(xy, roots, tris, cap, changed=(0,)):
     cnt)."""
     ids = list(xy)
     loc = {g: i for i, g in enumerate(ids)}
-    nv, nf = 16, 16
     lv_pos = np.zeros((nv, 3))
     for g, (x, y) in xy.items():
         lv_pos[loc[g]] = (x * cap, y * cap, 0.0)
@@ -782,3 +781,152 @@ def test_an_apex_is_not_moved_where_a_face_at_it_would_go_flat():
     np.testing.assert_array_equal(lv_pos, before)
     fa = np.flatnonzero(lf_alive[:cnt[1]])
     assert min(reference_min_angle_sine(*lv_pos[f]) for f in lf_v[fa]) > 1e-6
+
+
+# -- straight lips ---------------------------------------------------------------------------------------------
+
+
+def reference_triangulations(m):
+    """Every triangulation of a convex m-gon's corner indices 0..m-1, as lists of (i, k, j) faces: the side
+    (0, m - 1) lies in one face (0, k, m - 1), and each side of it is triangulated the same way."""
+    def of(i, j):
+        if j - i < 2:
+            return [[]]
+        return [left + [(i, k, j)] + right for k in range(i + 1, j) for left in of(i, k) for right in of(k, j)]
+    return of(0, m - 1)
+
+
+def reference_best_triangulation(poly):
+    """The largest smallest-angle sine over the triangulations of polygon ``poly`` whose faces are all
+    counter-clockwise and not flat; -1 if there is none."""
+    best = -1.0
+    for tris in reference_triangulations(len(poly)):
+        q = 2.0
+        for i, k, j in tris:
+            a, b, c = (np.append(poly[x], 0.0) for x in (i, k, j))
+            if np.cross(b - a, c - a)[2] <= 0.0:
+                q = -1.0
+                break
+            q = min(q, reference_min_angle_sine(a, b, c))
+        if q > 1e-6:
+            best = max(best, q)
+    return best
+
+
+def lip_polygons():
+    """Polygons a dropped point leaves: a lip point's neighbours along a straight lip with the faces fanned to
+    the vertices across (a thin one, a wide one, one reaching round a corner), and the cavities above."""
+    thin = np.array([[17.6, 0.0], [-12.0, 0.91], [-12.0, 0.0]])  # the polygon (b_end, P, b0), in snap caps
+    wide = np.array([[4.0, 0.0], [3.0, 2.5], [0.5, 3.0], [-2.0, 1.0], [-3.0, 0.0]])
+    corner = np.array([[2.0, 0.0], [2.0, 1.0], [0.0, 1.2], [-1.0, 3.0], [-1.5, 0.2], [-2.0, 0.0]])
+    notch = np.array([[3.0, 0.0], [1.0, 1.0], [0.0, 0.2], [-1.0, 1.0], [-3.0, 0.0]])  # no fan from 0.2 helps
+    return [thin, wide, corner, notch] + steiner_polygons()
+
+
+def test_best_triangulation_matches_brute_force():
+    from lacero_server.tear import kernels
+    for poly in lip_polygons():
+        m = len(poly)
+        tri = np.empty((m - 2, 3), np.int64)
+        q = kernels._best_triangulation(poly[:, 0].copy(), poly[:, 1].copy(), m, tri)
+        ref = reference_best_triangulation(poly)
+        assert q == pytest.approx(ref, rel=1e-12)
+        # its faces: counter-clockwise, tiling the polygon, their worst angle the one it returned
+        faces = [np.column_stack([poly[list(t)], np.zeros(3)]) for t in tri]
+        assert all(planar_area(f) > 0 for f in faces)
+        assert sum(planar_area(f) for f in faces) == pytest.approx(planar_area_of(poly), rel=1e-12)
+        assert min(reference_min_angle_sine(*f) for f in faces) == pytest.approx(q, rel=1e-12)
+    # a polygon no triangulation keeps counter-clockwise (a clockwise triangle)
+    tri = np.empty((1, 3), np.int64)
+    assert kernels._best_triangulation(np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0]), 3, tri) == -1.0
+
+
+def planar_area_of(poly):
+    x, y = poly[:, 0], poly[:, 1]
+    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+
+
+# After random strokes on the shared bunny (seed 1, 2 mm gap): the gap's straight side y = 0 from b0 to b_end,
+# with a point every 4 snap caps where one step's box ended and the next began, and P, 0.91 snap caps above it,
+# the one vertex across the narrow piece left of an input face. Every point on the side kept a face fanned to P;
+# the farther ones were under 1 degree. Q is a vertex beyond P's edge to b_end.
+LIP_XS = [-7.981, -3.993, -0.005, 3.983, 7.971, 11.959, 15.947]
+LIP_XY = {"b0": (-11.969, 0.0), **{f"b{i + 1}": (x, 0.0) for i, x in enumerate(LIP_XS)}, "be": (17.629, 0.0),
+          "P": (-11.955, 0.909), "Q": (10.0, 6.0)}
+LIP_CHAIN = ["b0"] + [f"b{i + 1}" for i in range(len(LIP_XS))] + ["be"]
+
+
+def straight_lip(cap, origins=None, lift=0.0):
+    """The piece above in the plane, each fan face its own root (faces an earlier step cut from one input face):
+    (loc, roots, lv_pos, ..., cnt, vertex_pos, face_vert, cand, face_origin). The points on the side were made by
+    earlier steps (slots from 100 on); ``lift`` moves b4 off the line, in snap caps."""
+    xy = dict(LIP_XY)
+    xy["b4"] = (xy["b4"][0], lift)
+    fan = [(LIP_CHAIN[i], LIP_CHAIN[i + 1], "P") for i in range(len(LIP_CHAIN) - 1)]
+    tris = [((a, b, c), i) for i, (a, b, c) in enumerate(fan)] + [(("P", "be", "Q"), len(fan))]
+    roots = [t for t, _ in tris]
+    mesh = planar_local_mesh(xy, roots, tris, cap, changed=range(len(tris)), nv=24, nf=32)
+    loc, lv_pos, lv_glob = mesh[0], mesh[2], mesh[3]
+    for g in LIP_CHAIN[1:-1]:
+        lv_glob[loc[g]] = 100 + loc[g]
+    vertex_pos = np.zeros((200, 3))
+    for g, i in loc.items():
+        vertex_pos[lv_glob[i]] = lv_pos[i]
+    face_vert = np.array([[lv_glob[loc[g]] for g in t] for t in roots], np.int32)
+    cand = np.arange(len(roots), dtype=np.int32)
+    face_origin = np.zeros(len(roots), np.int32) if origins is None else np.asarray(origins, np.int32)
+    return (*mesh, vertex_pos, face_vert, cand, face_origin)
+
+
+def drop_straight_points(cap, lip):
+    from lacero_server.tear import kernels
+    loc, roots, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, vertex_pos, face_vert, \
+        cand, face_origin = lip
+    planes = np.array([[0.0, 0.0, 1.0, 0.0]])
+    kernels._drop_straight_points(vertex_pos, face_vert, cand, face_origin, 100, lv_pos, lv_glob, lf_v, lf_alive,
+                                  lf_root, lf_tag, lf_bary, lf_changed, cnt, np.zeros((0, 3), np.int64), 0, planes,
+                                  np.zeros((0, 5)), 0, np.full(3, -1.0), np.full(3, 1.0), 3.0 * cap, cap, 0.02 * cap)
+    return np.flatnonzero(lf_alive[:cnt[1]])
+
+
+def test_points_on_a_straight_lip_are_dropped():
+    """The piece above: every point on the straight side is dropped. The piece is one face (b0, b_end, P) at
+    1.76 degrees, beside the face across P's edge; no face under 1 degree is left. The new face's corners lie
+    outside its root, one of the fan's faces, in its plane: its coordinates there give their positions back."""
+    from lacero_server.tear import kernels
+    cap = 1e-3
+    lip = straight_lip(cap)
+    loc, lv_pos, lf_v, lf_bary, lf_root = lip[0], lip[2], lip[4], lip[8], lip[6]
+    before = [reference_min_angle_sine(*lv_pos[lf_v[f]]) for f in range(len(LIP_CHAIN) - 1)]
+    assert min(before) < kernels._SIN_1DEG
+    fa = drop_straight_points(cap, lip)
+    faces = {frozenset(lf_v[f].tolist()) for f in fa}
+    assert faces == {frozenset(loc[g] for g in ("b0", "be", "P")), frozenset(loc[g] for g in ("P", "be", "Q"))}
+    angles = [reference_min_angle_sine(*lv_pos[lf_v[f]]) for f in fa]
+    assert min(angles) == pytest.approx(np.sin(np.arctan2(0.909, 17.629 + 11.969)), rel=1e-2)
+    vertex_pos, face_vert = lip[11], lip[12]
+    for f in fa:
+        root = vertex_pos[face_vert[lip[13][lf_root[f]]]]
+        np.testing.assert_allclose(lf_bary[f] @ root, lv_pos[lf_v[f]], rtol=0, atol=1e-15)
+        assert planar_area(lv_pos[lf_v[f]]) > 0
+    _, count = edge_counts(lf_v[fa])
+    assert count.max() <= 2
+
+
+@pytest.mark.parametrize("case", ["two input faces", "off the line"])
+def test_points_off_a_straight_lip_or_between_input_faces_stay(case):
+    """The same piece, with the fan's faces from two input faces, or b4 1.5 snap caps off the line: the points
+    whose faces are not all from one input face, or that lie off the line between their neighbours, stay."""
+    cap = 1e-3
+    nfan = len(LIP_CHAIN) - 1
+    if case == "two input faces":
+        lip = straight_lip(cap, origins=[0] * 4 + [1] * (nfan - 4) + [1])
+    else:
+        lip = straight_lip(cap, lift=1.5)
+    loc = lip[0]
+    fa = drop_straight_points(cap, lip)
+    used = {int(v) for v in lip[4][fa].ravel()}
+    # b4 has faces from both input faces (between fan faces 3 and 4), or lies off the line
+    assert loc["b4"] in used
+    if case == "two input faces":
+        assert {loc[g] for g in LIP_CHAIN} - used == {loc[g] for g in LIP_CHAIN[1:4] + LIP_CHAIN[5:-1]}

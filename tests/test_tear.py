@@ -109,6 +109,9 @@ def test_many_small_steps_cut_the_same_line_as_one_step():
     nearest = np.linalg.norm(p1[b1][:, None, :] - p2[b2][None, :, :], axis=-1).min(axis=1)
     # each cut may snap a crossing by up to the snap cap, in opposite directions
     assert nearest.max() <= 2 * e1.tol.snap_cap, "the one-step cut has crossings the 60-step cut lacks"
+    # and the 60-step cut has hardly more points: those where one step ended and the next began inside an input
+    # face are dropped (82 and 84 lip vertices; 104 before points were dropped)
+    assert len(b2) <= len(b1) + 2
 
 
 def test_curved_stroke_follows_the_curve():

@@ -30,6 +30,10 @@ interior points of the tear get one vertex per side, its end points stay single 
 ends), and an existing tear's boundary separates fans by itself, so restarting on or crossing a tear needs no
 special case. Width > 0 removes the faces whose centroid lies inside a box instead.
 
+Last, a point an earlier step left on a straight stretch of a lip (where one step ended and the next began)
+is dropped, and the polygon around it triangulated anew (see "Straight lips" below): a stroke torn in many
+small steps then has the points of one torn in a single step.
+
 Every new face keeps the face of the input it came from (its *root*) and the barycentric coordinates of its
 corners with respect to that root's corners, so all per-corner attributes are interpolated afterwards with
 the same coordinates as the positions.
@@ -2313,9 +2317,10 @@ def _split_fans(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, cut, ncut, pla
 # vertex across a narrow piece grow thinner with every step, down to slivers no flip or Steiner point mends,
 # because every point on the lip must keep a face. Such a point is dropped: its faces are replaced by the best
 # triangulation of the polygon around it. It must not be a vertex of the tissue as the engine got it, its
-# faces must all come from one input face and lie in one plane, and it must lie on the straight line between
-# its two neighbours along the lip. The new faces' corners lie in the plane of their root, within that input
-# face, possibly outside the root itself.
+# faces must all come from one input face and lie in one plane, and it must lie within a snap cap of the
+# straight line between its two neighbours along the lip (a blade tip may have snapped onto an edge). Beside
+# a gap, that line must pass on the tissue's side of it, so the gap only grows. The new faces' corners lie in
+# the plane of their root, within that input face, possibly outside the root itself.
 
 _MAX_LINK = 24  # most faces around a point the pass drops
 _BARY_IN = 1e-9  # how far outside its root (in barycentric terms) a corner this step made may lie
@@ -2452,7 +2457,7 @@ def _faces_on_edge(lf_v, lf_alive, nlf, a, b):
 
 @njit(cache=True, nogil=True)
 def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
-              lf_changed, cnt, nf_before, v, fan, nf, link, straight):
+              lf_changed, cnt, nf_before, v, fan, nf, link, straight, flat, shrink_only):
     """Drop local vertex v, whose open fan ``fan[:nf]`` has the polygon ``link[:nf + 1]`` around it, when its
     faces come from one input face and lie in one plane, v lies on the straight line between the polygon's ends,
     and the polygon's best triangulation has no smaller angle than the fan (or none under 3 degrees). Returns
@@ -2486,6 +2491,12 @@ def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, l
     nx /= ln
     ny /= ln
     nz /= ln
+    if shrink_only and d > flat:
+        # the polygon's closing edge must pass on v's inner side: the tissue gives up the sliver between them
+        # (the gap grows by it), and never reaches across v into the gap
+        cr = _cross(p1, p0, pv)
+        if cr[0] * nx + cr[1] * ny + cr[2] * nz > 0.0:
+            return False
     ex = p0[0] - pv[0]
     ey = p0[1] - pv[1]
     ez = p0[2] - pv[2]
@@ -2503,7 +2514,7 @@ def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, l
         x = lv_pos[link[i], 0] - pv[0]
         y = lv_pos[link[i], 1] - pv[1]
         z = lv_pos[link[i], 2] - pv[2]
-        if abs(x * nx + y * ny + z * nz) > straight:
+        if abs(x * nx + y * ny + z * nz) > flat:
             return False
         px[i] = x * ex + y * ey + z * ez
         py[i] = x * fx + y * fy + z * fz
@@ -2606,7 +2617,8 @@ def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, l
 
 @njit(cache=True, nogil=True)
 def _drop_straight_points(vertex_pos, face_vert, cand, face_origin, first_new, lv_pos, lv_glob, lf_v, lf_alive,
-                          lf_root, lf_tag, lf_bary, lf_changed, cnt, planes, boxes, nboxes, lo, hi, near, straight):
+                          lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut, planes, boxes, nboxes, lo, hi,
+                          near, straight, flat):
     """Drop every point that only splits a straight stretch of a lip (see above), among the vertices of the
     faces this step changed. Vertices of the tissue as the engine got it (slots under ``first_new``) stay."""
     fan = np.empty(_MAX_LINK, np.int64)
@@ -2615,11 +2627,16 @@ def _drop_straight_points(vertex_pos, face_vert, cand, face_origin, first_new, l
     for _round in range(4):
         nlv = cnt[0]
         start, vf = _vertex_faces(lf_v, lf_alive, nlv, cnt[1])
+        # the vertices of faces the step changed (removed ones too) and of its cut: a cut vertex's first fan
+        # keeps it, and may be a fan of faces the step left as they were
         touched = np.zeros(nlv, np.bool_)
         for f in range(cnt[1]):
-            if lf_alive[f] and lf_changed[f]:
+            if lf_changed[f]:
                 for i in range(3):
                     touched[lf_v[f, i]] = True
+        for k in range(ncut):
+            touched[cut[k, 0]] = True
+            touched[cut[k, 1]] = True
         stale = np.zeros(nlv, np.bool_)
         dropped = False
         for v in range(nlv):
@@ -2633,7 +2650,7 @@ def _drop_straight_points(vertex_pos, face_vert, cand, face_origin, first_new, l
             if nf == 0:
                 continue
             if _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag,
-                         lf_bary, lf_changed, cnt, nf_before, v, fan, nf, link, straight):
+                         lf_bary, lf_changed, cnt, nf_before, v, fan, nf, link, straight, flat, nboxes > 0):
                 dropped = True
                 stale[v] = True
                 for i in range(nf + 1):
@@ -3137,8 +3154,8 @@ def _remove_shreds(vertex_pos, face_vert, queried, lv_pos, lv_glob, lf_v, lf_ali
 
     A shred is an alive face with a face of ``gone[:ngone]`` (the faces this gap removed) across one of its
     edges and no alive face across any: each of its other edges has a removed face across it, or none at all
-    where every face at the edge's ends is known to be local (:func:`_all_faces_local`), or where the input
-    has no other face at that edge (:func:`_open_among`). Only faces with
+    where every face at one of the edge's ends is known to be local (:func:`_all_faces_local`: a face across
+    would be one of them), or where the input has no other face at that edge (:func:`_open_among`). Only faces with
     two corners at removed faces are looked at, and only faces at an edge's end are searched for its partner."""
     if ngone == 0:
         return
@@ -3171,7 +3188,7 @@ def _remove_shreds(vertex_pos, face_vert, queried, lv_pos, lv_glob, lf_v, lf_ali
             if across:
                 lost = True
             elif not (_all_faces_local(lv_pos, lv_glob, u, planes, boxes, nboxes, lo, hi, near)
-                      and _all_faces_local(lv_pos, lv_glob, v, planes, boxes, nboxes, lo, hi, near)) \
+                      or _all_faces_local(lv_pos, lv_glob, v, planes, boxes, nboxes, lo, hi, near)) \
                     and not _open_among(vertex_pos, face_vert, queried, lo, hi, lv_glob[u], lv_glob[v]):
                 shred = False
                 break
@@ -3409,8 +3426,8 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
             return
 
     _drop_straight_points(vertex_pos, face_vert, cand, face_origin, first_new, lv_pos, lv_glob, lf_v, lf_alive,
-                          lf_root, lf_tag, lf_bary, lf_changed, cnt, planes, boxes, nboxes, lo, hi, near,
-                          0.1 * snap_base)
+                          lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut_box[0], planes, boxes, nboxes, lo,
+                          hi, near, snap_cap, 0.1 * snap_base)
 
     # Emit. New local vertices get output numbers in creation order; only referenced ones are kept.
     nlv = cnt[0]
