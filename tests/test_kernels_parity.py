@@ -828,7 +828,7 @@ def test_best_triangulation_matches_brute_force():
     for poly in lip_polygons():
         m = len(poly)
         tri = np.empty((m - 2, 3), np.int64)
-        q = kernels._best_triangulation(poly[:, 0].copy(), poly[:, 1].copy(), m, tri)
+        q = kernels._best_triangulation(poly[:, 0].copy(), poly[:, 1].copy(), m, tri, *triangulation_scratch(m))
         ref = reference_best_triangulation(poly)
         assert q == pytest.approx(ref, rel=1e-12)
         # its faces: counter-clockwise, tiling the polygon, their worst angle the one it returned
@@ -838,7 +838,13 @@ def test_best_triangulation_matches_brute_force():
         assert min(reference_min_angle_sine(*f) for f in faces) == pytest.approx(q, rel=1e-12)
     # a polygon no triangulation keeps counter-clockwise (a clockwise triangle)
     tri = np.empty((1, 3), np.int64)
-    assert kernels._best_triangulation(np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0]), 3, tri) == -1.0
+    assert kernels._best_triangulation(np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0]), 3, tri,
+                                       *triangulation_scratch(3)) == -1.0
+
+
+def triangulation_scratch(m):
+    """Scratch for _best_triangulation, filled with garbage (the kernel must set what it reads)."""
+    return np.full((m + 2, m + 2), 7.0), np.full((m + 2, m + 2), 5, np.int64), np.full((m, 2), 3, np.int64)
 
 
 def planar_area_of(poly):

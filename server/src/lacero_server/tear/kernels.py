@@ -2327,13 +2327,16 @@ _BARY_IN = 1e-9  # how far outside its root (in barycentric terms) a corner this
 
 
 @njit(cache=True, nogil=True)
-def _best_triangulation(px, py, m, tri):
+def _best_triangulation(px, py, m, tri, best, arg, stack):
     """The triangulation of polygon P (2-D, counter-clockwise, m corners) whose smallest angle is largest, by
     dynamic programming over its diagonals. Writes its m - 2 faces to ``tri`` as corner indices and returns the
     sine of that angle; -1 when no triangulation has every face counter-clockwise and not flat. (Faces that are
-    all counter-clockwise tile the polygon exactly: their winding numbers add up to the polygon's.)"""
-    best = np.full((m, m), -1.0)
-    arg = np.full((m, m), -1, np.int64)
+    all counter-clockwise tile the polygon exactly: their winding numbers add up to the polygon's.) ``best``,
+    ``arg`` (at least m x m) and ``stack`` (m x 2) are scratch."""
+    for i in range(m):
+        for j in range(m):
+            best[i, j] = -1.0
+            arg[i, j] = -1
     for i in range(m - 1):
         best[i, i + 1] = 2.0
     for span in range(2, m):
@@ -2365,7 +2368,6 @@ def _best_triangulation(px, py, m, tri):
     if arg[0, m - 1] < 0:
         return -1.0
     # read the faces back off the table
-    stack = np.empty((m, 2), np.int64)
     stack[0, 0] = 0
     stack[0, 1] = m - 1
     ns = 1
@@ -2390,10 +2392,11 @@ def _best_triangulation(px, py, m, tri):
 
 
 @njit(cache=True, nogil=True)
-def _lip_fan(lf_v, lf_alive, start, vf, v, fan, link):
-    """The faces around local vertex v in order, when they make one open fan (v on the tissue's boundary): the
-    faces go to ``fan`` and the polygon around v to ``link`` (the fan's first face's next corner after v, then
-    every face's last corner). Returns the number of faces; 0 when they are not one open fan or too many."""
+def _lip_fan(lf_v, lf_alive, start, vf, since, nlf, v, fan, link):
+    """The faces around local vertex v in order (see :func:`_faces_around`), when they make one open fan (v on
+    the tissue's boundary): the faces go to ``fan`` and the polygon around v to ``link`` (the fan's first face's
+    next corner after v, then every face's last corner). Returns the number of faces; 0 when they are not one
+    open fan or too many."""
     nf = 0
     for r in range(start[v], start[v + 1]):
         h = vf[r]
@@ -2402,7 +2405,26 @@ def _lip_fan(lf_v, lf_alive, start, vf, v, fan, link):
                 return 0
             fan[nf] = h
             nf += 1
+    for h in range(since, nlf):
+        if lf_alive[h] and (lf_v[h, 0] == v or lf_v[h, 1] == v or lf_v[h, 2] == v):
+            if nf >= _MAX_LINK:
+                return 0
+            fan[nf] = h
+            nf += 1
     if nf < 2:
+        return 0
+    # a closed fan (v inside the tissue, as most vertices are) has the same corners after v as before it
+    sa = 0
+    sb = 0
+    xa = 0
+    xb = 0
+    for i in range(nf):
+        c, a, b = _opposite(lf_v, fan[i], v)
+        sa += a
+        sb += b
+        xa ^= a
+        xb ^= b
+    if sa == sb and xa == xb:
         return 0
     # the first face: its corner after v is no face's corner before v
     first = -1
@@ -2447,17 +2469,45 @@ def _lip_fan(lf_v, lf_alive, start, vf, v, fan, link):
 
 
 @njit(cache=True, nogil=True)
-def _faces_on_edge(lf_v, lf_alive, nlf, a, b):
-    n = 0
+def _mark_corners(lf_v, sel, nlf, out):
+    """Set ``out`` at the corners of every face f < nlf with ``sel[f]``."""
     for f in range(nlf):
-        if lf_alive[f] and _face_edge_slot(lf_v, f, a, b) >= 0:
+        if sel[f]:
+            for i in range(3):
+                out[lf_v[f, i]] = True
+
+
+@njit(cache=True, nogil=True)
+def _faces_around(lf_v, lf_alive, start, vf, since, nlf, x, out):
+    """The alive faces at local vertex x into ``out``: those :func:`_vertex_faces` listed, and those made since
+    (faces ``since`` to ``nlf``). Returns their number."""
+    n = 0
+    for r in range(start[x], start[x + 1]):
+        f = vf[r]
+        if lf_alive[f]:
+            out[n] = f
+            n += 1
+    for f in range(since, nlf):
+        if lf_alive[f] and (lf_v[f, 0] == x or lf_v[f, 1] == x or lf_v[f, 2] == x):
+            out[n] = f
             n += 1
     return n
 
 
 @njit(cache=True, nogil=True)
+def _faces_on_edge(lf_v, fs, n, a, b):
+    """How many of the faces ``fs[:n]`` have edge {a, b}."""
+    k = 0
+    for r in range(n):
+        if _face_edge_slot(lf_v, fs[r], a, b) >= 0:
+            k += 1
+    return k
+
+
+@njit(cache=True, nogil=True)
 def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
-              lf_changed, cnt, nf_before, v, fan, nf, link, straight, flat, shrink_only):
+              lf_changed, cnt, nf_before, start, vf, since, v, fan, nf, link, straight, flat, shrink_only, scratch_f,
+              scratch_i, tri, fs):
     """Drop local vertex v, whose open fan ``fan[:nf]`` has the polygon ``link[:nf + 1]`` around it, when its
     faces come from one input face and lie in one plane, v lies on the straight line between the polygon's ends,
     and the polygon's best triangulation has no smaller angle than the fan (or none under 3 degrees). Returns
@@ -2508,8 +2558,8 @@ def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, l
     fy = nz * ex - nx * ez
     fz = nx * ey - ny * ex
     m = nf + 1
-    px = np.empty(m)
-    py = np.empty(m)
+    px = scratch_f[0]
+    py = scratch_f[1]
     for i in range(m):
         x = lv_pos[link[i], 0] - pv[0]
         y = lv_pos[link[i], 1] - pv[1]
@@ -2518,60 +2568,59 @@ def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, l
             return False
         px[i] = x * ex + y * ey + z * ez
         py[i] = x * fx + y * fy + z * fz
-    tri = np.empty((m - 2, 3), np.int64)
-    q_new = _best_triangulation(px, py, m, tri)
+    q_new = _best_triangulation(px, py, m, tri, scratch_f[2:], scratch_i, scratch_i[m:])
     if q_new < min(q_old, _SIN_GOOD):
         return False
-    # no new edge may exist already (the polygon's closing edge, or a diagonal)
     nlf = cnt[1]
-    for k in range(m - 2):
-        for e in range(3):
-            i = tri[k, e]
-            j = tri[k, (e + 1) % 3]
-            if j - i != 1 and _has_edge(lf_v, lf_alive, nlf, link[i], link[j]):
-                return False
     if nlf + m - 2 > lf_v.shape[0]:
         return False
-    if m == 3 and _faces_on_edge(lf_v, lf_alive, nlf, link[0], link[1]) < 2 \
-            and _faces_on_edge(lf_v, lf_alive, nlf, link[1], link[2]) < 2:
-        return False  # the one face left would have no neighbour (a fragment the tear cut out stays as it is)
-    # nor may an end of the polygon keep one face where it had more: that face would hang by one edge, and the
-    # next cut near it would cut it off
-    for end in (0, m - 1):
-        x = link[end]
-        before = 0
-        for f in range(nlf):
-            if lf_alive[f] and (lf_v[f, 0] == x or lf_v[f, 1] == x or lf_v[f, 2] == x):
-                before += 1
-        after = before - (1 if end == 0 else 1)  # the fan's first (last) face is the only one at link[0] (link[m - 1])
-        for k in range(m - 2):
-            if tri[k, 0] == end or tri[k, 1] == end or tri[k, 2] == end:
-                after += 1
-        if after < 2 and after < before:
-            return False
-    # a vertex this step made must keep a face the drops did not make: the record lists such faces first, and a
-    # new vertex's first face is the one whose root it is interpolated in (by the particle map, for one)
     for i in range(m):
         x = link[i]
-        if lv_glob[x] >= 0:
-            continue
-        kept = False
-        for f in range(nf_before):
-            if lf_alive[f] and (lf_v[f, 0] == x or lf_v[f, 1] == x or lf_v[f, 2] == x):
-                inside_fan = False
-                for j in range(nf):
-                    if fan[j] == f:
-                        inside_fan = True
+        n = _faces_around(lf_v, lf_alive, start, vf, since, nlf, x, fs)
+        # no new edge may exist already (the polygon's closing edge, or a diagonal): faces at x would have it
+        for k in range(m - 2):
+            for e in range(3):
+                if tri[k, e] == i:
+                    j = tri[k, (e + 1) % 3]
+                    if j - i != 1 and _faces_on_edge(lf_v, fs, n, x, link[j]) > 0:
+                        return False
+        if i == 0 or i == m - 1:
+            # an end of the polygon may not keep one face where it had more: that face would hang by one edge,
+            # and the next cut near it would cut it off (the fan's first and last faces are the only ones at its
+            # ends)
+            after = n - 1
+            for k in range(m - 2):
+                if tri[k, 0] == i or tri[k, 1] == i or tri[k, 2] == i:
+                    after += 1
+            if after < 2 and after < n:
+                return False
+            # nor may the one face left have no neighbour (a fragment the tear cut out stays as it is)
+            if m == 3 and i == 0 and _faces_on_edge(lf_v, fs, n, x, link[1]) < 2:
+                n2 = _faces_around(lf_v, lf_alive, start, vf, since, nlf, link[2], fs)
+                if _faces_on_edge(lf_v, fs, n2, link[2], link[1]) < 2:
+                    return False
+                n = _faces_around(lf_v, lf_alive, start, vf, since, nlf, x, fs)
+        if lv_glob[x] < 0:
+            # a vertex this step made must keep a face the drops did not make: the record lists such faces first,
+            # and a new vertex's first face is the one whose root it is interpolated in (by the particle map)
+            kept = False
+            for r in range(n):
+                f = fs[r]
+                if f < nf_before:
+                    inside_fan = False
+                    for j in range(nf):
+                        if fan[j] == f:
+                            inside_fan = True
+                            break
+                    if not inside_fan:
+                        kept = True
                         break
-                if not inside_fan:
-                    kept = True
-                    break
-        if not kept:
-            return False
+            if not kept:
+                return False
     # each new face takes the root (among the fan's) its corners lie least far outside of; corners this step
     # made must lie in it
-    bary = np.empty(3)
-    troot = np.empty(m - 2, np.int64)
+    bary = scratch_f[0, :3]  # px and py are done with
+    troot = fs
     for k in range(m - 2):
         best_r = -1
         best_out = np.inf
@@ -2623,40 +2672,51 @@ def _drop_straight_points(vertex_pos, face_vert, cand, face_origin, first_new, l
     faces this step changed. Vertices of the tissue as the engine got it (slots under ``first_new``) stay."""
     fan = np.empty(_MAX_LINK, np.int64)
     link = np.empty(_MAX_LINK + 1, np.int64)
+    # scratch for _try_drop, made when a point first gets that far (most steps have none)
+    scratch_f = np.empty((1, 1))
+    scratch_i = np.empty((1, 1), np.int64)
+    tri = np.empty((1, 3), np.int64)
+    fs = np.empty(1, np.int64)
     nf_before = cnt[1]  # faces from here on are the drops' own
+    nlv = cnt[0]
+    # first the vertices of faces the step changed (removed ones too) and of its cut (a cut vertex's first fan
+    # keeps it, and may be a fan of faces the step left as they were), then those around each point dropped
+    look = np.zeros(nlv, np.bool_)
+    _mark_corners(lf_v, lf_changed, cnt[1], look)
+    for k in range(ncut):
+        look[cut[k, 0]] = True
+        look[cut[k, 1]] = True
+    gone = np.zeros(nlv, np.bool_)
+    since = cnt[1]  # the faces listed at each vertex, and those the drops make after
+    start, vf = _vertex_faces(lf_v, lf_alive, nlv, since)
     for _round in range(4):
-        nlv = cnt[0]
-        start, vf = _vertex_faces(lf_v, lf_alive, nlv, cnt[1])
-        # the vertices of faces the step changed (removed ones too) and of its cut: a cut vertex's first fan
-        # keeps it, and may be a fan of faces the step left as they were
-        touched = np.zeros(nlv, np.bool_)
-        for f in range(cnt[1]):
-            if lf_changed[f]:
-                for i in range(3):
-                    touched[lf_v[f, i]] = True
-        for k in range(ncut):
-            touched[cut[k, 0]] = True
-            touched[cut[k, 1]] = True
-        stale = np.zeros(nlv, np.bool_)
+        again = np.zeros(nlv, np.bool_)
         dropped = False
         for v in range(nlv):
-            if not touched[v] or stale[v]:
+            if not look[v] or again[v] or gone[v]:
                 continue
             if 0 <= lv_glob[v] < first_new:
                 continue
             if not _all_faces_local(lv_pos, lv_glob, v, planes, boxes, nboxes, lo, hi, near):
                 continue
-            nf = _lip_fan(lf_v, lf_alive, start, vf, v, fan, link)
+            nf = _lip_fan(lf_v, lf_alive, start, vf, since, cnt[1], v, fan, link)
             if nf == 0:
                 continue
+            if fs.shape[0] == 1:
+                scratch_f = np.empty((_MAX_LINK + 3, _MAX_LINK + 1))
+                scratch_i = np.empty((2 * _MAX_LINK + 2, _MAX_LINK + 1), np.int64)
+                tri = np.empty((_MAX_LINK - 1, 3), np.int64)
+                fs = np.empty(cnt[1], np.int64)  # faces at a vertex (drops leave fewer faces alive)
             if _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag,
-                         lf_bary, lf_changed, cnt, nf_before, v, fan, nf, link, straight, flat, nboxes > 0):
+                         lf_bary, lf_changed, cnt, nf_before, start, vf, since, v, fan, nf, link, straight, flat,
+                         nboxes > 0, scratch_f, scratch_i, tri, fs):
                 dropped = True
-                stale[v] = True
+                gone[v] = True
                 for i in range(nf + 1):
-                    stale[link[i]] = True
+                    again[link[i]] = True  # its faces changed: looked at in the next round
         if not dropped:
             return
+        look = again
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -3432,10 +3492,7 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
     # Emit. New local vertices get output numbers in creation order; only referenced ones are kept.
     nlv = cnt[0]
     used = np.zeros(nlv, np.bool_)
-    for f in range(cnt[1]):
-        if lf_alive[f]:
-            for i in range(3):
-                used[lf_v[f, i]] = True
+    _mark_corners(lf_v, lf_alive, cnt[1], used)
     out_id = np.full(nlv, -1, np.int64)
     nnew = 0
     for v in range(nlv):
