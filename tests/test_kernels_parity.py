@@ -936,3 +936,55 @@ def test_points_off_a_straight_lip_or_between_input_faces_stay(case):
     assert loc["b4"] in used
     if case == "two input faces":
         assert {loc[g] for g in LIP_CHAIN} - used == {loc[g] for g in LIP_CHAIN[1:4] + LIP_CHAIN[5:-1]}
+
+
+# After random strokes on the shared bunny (2 mm gap): the gap's side runs from A to B; X, a point inside the
+# tissue, lies 0.1 snap caps from it, so the cap (A, B, X) has under 1 degree at A and B. Nothing lies across AB.
+SHAVE_XY = {"A": (0.0, 0.0), "B": (12.0, 0.0), "X": (5.0, 0.1), "C": (12.0, 6.0), "D": (0.0, 6.0)}
+SHAVE_TRIS = [(("A", "B", "X"), 0), (("B", "C", "X"), 1), (("C", "D", "X"), 2), (("D", "A", "X"), 3)]
+
+
+def shave(cap, xy=SHAVE_XY, tris=SHAVE_TRIS):
+    from lacero_server.tear import kernels
+    loc, roots, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt = \
+        planar_local_mesh(xy, [t for t, _ in tris], tris, cap, changed=())
+    lv_glob[:] = -1  # made by the step: every face at them is local
+    box = np.array([[0.0, 1.0, 0.0, -1.0 * cap, 1.0 * cap]])  # the gap's slab below AB (unused here)
+    kernels._shave_caps(np.zeros((1, 3)), np.zeros((1, 3), np.int32), np.zeros(0, np.int32), lv_pos, lv_glob, lf_v,
+                        lf_alive, lf_changed, cnt, box[:, :4], box, 1, np.full(3, -1.0), np.full(3, 1.0), 3 * cap,
+                        cap)
+    return loc, lv_pos, lf_v, lf_alive, lf_changed, cnt
+
+
+def test_a_cap_on_the_gaps_side_with_its_apex_inside_the_tissue_goes_with_the_gap():
+    from lacero_server.tear import kernels
+    cap = 1e-3
+    loc, lv_pos, lf_v, lf_alive, lf_changed, cnt = shave(cap)
+    assert reference_min_angle_sine(*np.column_stack([np.array([SHAVE_XY[g] for g in "ABX"]) * cap,
+                                                      np.zeros(3)])) < kernels._SIN_1DEG
+    assert not lf_alive[0] and lf_changed[0]
+    assert lf_alive[1:4].all() and not lf_changed[1:4].any()  # the others stay as they were
+    # X now lies on the tissue's boundary, between A and B: one boundary loop A -> B -> C -> D -> A becomes
+    # A -> X -> B ... with X at the notch
+    _, count = edge_counts(lf_v[1:4])
+    boundary = {frozenset(e) for e, c in zip(*np.unique(np.sort(lf_v[1:4][:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2),
+                                                                 axis=1), axis=0, return_counts=True)) if c == 1}
+    assert frozenset((loc["A"], loc["X"])) in boundary and frozenset((loc["X"], loc["B"])) in boundary
+    assert count.max() <= 2
+
+
+@pytest.mark.parametrize("case", ["apex on the boundary", "apex beyond a snap cap", "long edge inside"])
+def test_a_cap_is_not_shaved_where_that_would_pinch_the_boundary_or_reach_too_far(case):
+    cap = 1e-3
+    xy, tris = dict(SHAVE_XY), list(SHAVE_TRIS)
+    if case == "apex on the boundary":
+        tris = tris[:3]  # X already has two boundary edges: taking the cap would touch two boundaries at X
+    elif case == "apex beyond a snap cap":
+        xy.update(B=(300.0, 0.0), C=(300.0, 6.0), X=(150.0, 1.15))  # 0.44 degrees at A, 1.15 snap caps off AB
+    else:
+        xy["E"] = (6.0, -6.0)
+        tris = tris + [(("B", "A", "E"), 4)]  # a face across AB: nothing to shave
+    loc, lv_pos, lf_v, lf_alive, lf_changed, cnt = shave(cap, xy, tris)
+    from lacero_server.tear import kernels
+    assert kernels._sin_min_angle(*lv_pos[lf_v[0]]) < kernels._SIN_1DEG  # a cap all the same
+    assert lf_alive[:len(tris)].all() and not lf_changed.any()

@@ -3258,6 +3258,60 @@ def _remove_shreds(vertex_pos, face_vert, queried, lv_pos, lv_glob, lf_v, lf_ali
 
 
 @njit(cache=True, nogil=True)
+def _is_open(vertex_pos, face_vert, queried, lv_pos, lv_glob, lf_v, lf_alive, start, vf, u, v, planes, boxes, nboxes,
+             lo, hi, near):
+    """Whether local edge u -> v has no alive face across: none among the local faces, which hold every face
+    there when all faces at one of its ends are local, or none in the input (see :func:`_remove_shreds`)."""
+    if _partner_at(lf_v, lf_alive, start, vf, u, v) >= 0:
+        return False
+    return _all_faces_local(lv_pos, lv_glob, u, planes, boxes, nboxes, lo, hi, near) \
+        or _all_faces_local(lv_pos, lv_glob, v, planes, boxes, nboxes, lo, hi, near) \
+        or _open_among(vertex_pos, face_vert, queried, lo, hi, lv_glob[u], lv_glob[v])
+
+
+@njit(cache=True, nogil=True)
+def _shave_caps(vertex_pos, face_vert, queried, lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, planes, boxes,
+                nboxes, lo, hi, near, snap_cap):
+    """Beside a gap, remove every cap under 1 degree whose long edge lies on the tissue's boundary and whose
+    apex lies within a snap cap of it, inside the tissue: the gap takes the sliver, and the apex joins its edge.
+    No flip can mend such a cap (nothing lies across its long edge) and no point inside it can. The apex must be
+    inside the tissue (every edge at it has a face across), so that it leaves no two boundaries touching there."""
+    start, vf = _vertex_faces(lf_v, lf_alive, cnt[0], cnt[1])
+    for f in range(cnt[1]):
+        if not lf_alive[f]:
+            continue
+        pa = _pt(lv_pos, lf_v[f, 0])
+        pb = _pt(lv_pos, lf_v[f, 1])
+        pc = _pt(lv_pos, lf_v[f, 2])
+        if _sin_min_angle(pa, pb, pc) >= _SIN_1DEG:
+            continue
+        i = _widest_corner(lv_pos, lf_v, f)
+        x = lf_v[f, i]
+        u = lf_v[f, (i + 1) % 3]
+        w = lf_v[f, (i + 2) % 3]
+        d, t = _point_segment_dist(_pt(lv_pos, x), _pt(lv_pos, u), _pt(lv_pos, w))
+        if d > snap_cap or t <= 0.0 or t >= 1.0:
+            continue
+        if not _is_open(vertex_pos, face_vert, queried, lv_pos, lv_glob, lf_v, lf_alive, start, vf, u, w, planes,
+                        boxes, nboxes, lo, hi, near):
+            continue
+        if not _all_faces_local(lv_pos, lv_glob, x, planes, boxes, nboxes, lo, hi, near):
+            continue
+        inside = True
+        for r in range(start[x], start[x + 1]):
+            g = vf[r]
+            if not lf_alive[g]:
+                continue
+            c, a, b = _opposite(lf_v, g, x)
+            if _partner_at(lf_v, lf_alive, start, vf, x, a) < 0 or _partner_at(lf_v, lf_alive, start, vf, b, x) < 0:
+                inside = False
+                break
+        if inside:
+            lf_alive[f] = False
+            lf_changed[f] = True
+
+
+@njit(cache=True, nogil=True)
 def _on_slab_side(lv_pos, lf_v, f, box, tol):
     """Whether all three corners of face f lie within ``tol`` of the same side of the slab ``box`` (n, d, half
     width)."""
@@ -3484,6 +3538,8 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
         if r < 0:
             counts[STATUS] = r
             return
+        _shave_caps(vertex_pos, face_vert, queried, lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, planes, boxes,
+                    nboxes, lo, hi, near, snap_cap)
 
     _drop_straight_points(vertex_pos, face_vert, cand, face_origin, first_new, lv_pos, lv_glob, lf_v, lf_alive,
                           lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut_box[0], planes, boxes, nboxes, lo,
