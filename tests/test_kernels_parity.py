@@ -862,13 +862,16 @@ LIP_XY = {"b0": (-11.969, 0.0), **{f"b{i + 1}": (x, 0.0) for i, x in enumerate(L
 LIP_CHAIN = ["b0"] + [f"b{i + 1}" for i in range(len(LIP_XS))] + ["be"]
 
 
-def straight_lip(cap, origins=None, lift=0.0):
+def straight_lip(cap, origins=None, lift=0.0, closed=False):
     """The piece above in the plane, each fan face its own root (faces an earlier step cut from one input face):
     (loc, roots, lv_pos, ..., cnt, vertex_pos, face_vert, cand, face_origin). The points on the side were made by
     earlier steps (slots from 100 on); ``lift`` moves b4 off the line, in snap caps."""
     xy = dict(LIP_XY)
     xy["b4"] = (xy["b4"][0], lift)
     fan = [(LIP_CHAIN[i], LIP_CHAIN[i + 1], "P") for i in range(len(LIP_CHAIN) - 1)]
+    if closed:  # the points lie inside the tissue: faces below them too, fanned to S
+        xy["S"] = (3.0, -8.0)
+        fan += [(LIP_CHAIN[i + 1], LIP_CHAIN[i], "S") for i in range(len(LIP_CHAIN) - 1)]
     tris = [((a, b, c), i) for i, (a, b, c) in enumerate(fan)] + [(("P", "be", "Q"), len(fan))]
     roots = [t for t, _ in tris]
     mesh = planar_local_mesh(xy, roots, tris, cap, changed=range(len(tris)), nv=24, nf=32)
@@ -915,6 +918,25 @@ def test_points_on_a_straight_lip_are_dropped():
         root = vertex_pos[face_vert[lip[13][lf_root[f]]]]
         np.testing.assert_allclose(lf_bary[f] @ root, lv_pos[lf_v[f]], rtol=0, atol=1e-15)
         assert planar_area(lv_pos[lf_v[f]]) > 0
+    _, count = edge_counts(lf_v[fa])
+    assert count.max() <= 2
+
+
+def test_points_inside_the_tissue_with_a_sliver_around_them_are_dropped():
+    """The same points with faces below them as well, fanned to S: each lies inside the tissue. Those with a
+    face under 1 degree around them (b4 to b7, the faces above reach 1.09 degrees at b3) are dropped; the others
+    stay, as a point inside the tissue is only dropped to mend a sliver. No face under 1 degree is left: the
+    thinnest is (b_end, P, b3), at 1.76 degrees."""
+    from lacero_server.tear import kernels
+    cap = 1e-3
+    lip = straight_lip(cap, closed=True)
+    loc, lv_pos, lf_v = lip[0], lip[2], lip[4]
+    fa = drop_straight_points(cap, lip)
+    used = {int(v) for v in lf_v[fa].ravel()}
+    assert used == {loc[g] for g in ("b0", "b1", "b2", "b3", "be", "P", "S", "Q")}
+    assert min(reference_min_angle_sine(*lv_pos[lf_v[f]]) for f in fa) > kernels._SIN_1DEG
+    area = sum(planar_area(lv_pos[lf_v[f]]) for f in range(2 * (len(LIP_CHAIN) - 1) + 1))
+    assert sum(planar_area(lv_pos[lf_v[f]]) for f in fa) == pytest.approx(area, rel=1e-12)
     _, count = edge_counts(lf_v[fa])
     assert count.max() <= 2
 

@@ -2319,8 +2319,11 @@ def _split_fans(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, cut, ncut, pla
 # triangulation of the polygon around it. It must not be a vertex of the tissue as the engine got it, its
 # faces must all come from one input face and lie in one plane, and it must lie within a snap cap of the
 # straight line between its two neighbours along the lip (a blade tip may have snapped onto an edge). Beside
-# a gap, that line must pass on the tissue's side of it, so the gap only grows. The new faces' corners lie in
-# the plane of their root, within that input face, possibly outside the root itself.
+# a gap, that line must pass on the tissue's side of it, so the gap only grows. A point the tear made inside
+# the tissue (a tip of a cut that did not split there, a point of an earlier pass), whose faces come from one
+# input face and lie in one plane, is dropped too where a face around it is under 1 degree and the polygon's
+# best triangulation is better. The new faces' corners lie in the plane of their root, within that input
+# face, possibly outside the root itself.
 
 _MAX_LINK = 24  # most faces around a point the pass drops
 _BARY_IN = 1e-9  # how far outside its root (in barycentric terms) a corner this step made may lie
@@ -2392,11 +2395,11 @@ def _best_triangulation(px, py, m, tri, best, arg, stack):
 
 
 @njit(cache=True, nogil=True)
-def _lip_fan(lf_v, lf_alive, start, vf, since, nlf, v, fan, link):
-    """The faces around local vertex v in order (see :func:`_faces_around`), when they make one open fan (v on
-    the tissue's boundary): the faces go to ``fan`` and the polygon around v to ``link`` (the fan's first face's
-    next corner after v, then every face's last corner). Returns the number of faces; 0 when they are not one
-    open fan or too many."""
+def _lip_fan(lf_v, lf_alive, start, vf, since, nlf, v, fan, link, lv_pos):
+    """The faces around local vertex v in order (see :func:`_faces_around`), when they make one fan: the faces
+    go to ``fan`` and the polygon around v to ``link`` (the fan's first face's next corner after v, then every
+    face's last corner; a closed fan, around a vertex inside the tissue, ends where it began). Returns the
+    number of faces; 0 when they are not one fan, too many, or a closed fan without a face under 1 degree."""
     nf = 0
     for r in range(start[v], start[v + 1]):
         h = vf[r]
@@ -2424,9 +2427,16 @@ def _lip_fan(lf_v, lf_alive, start, vf, since, nlf, v, fan, link):
         sb += b
         xa ^= a
         xb ^= b
-    if sa == sb and xa == xb:
-        return 0
-    # the first face: its corner after v is no face's corner before v
+    closed = sa == sb and xa == xb
+    if closed:
+        # inside the tissue: only a fan with a sliver is worth ordering
+        worst = 1.0
+        for i in range(nf):
+            worst = min(worst, _sin_min_angle(_pt(lv_pos, lf_v[fan[i], 0]), _pt(lv_pos, lf_v[fan[i], 1]),
+                                              _pt(lv_pos, lf_v[fan[i], 2])))
+        if worst >= _SIN_1DEG:
+            return 0
+    # the first face: its corner after v is no face's corner before v (any face, for a closed fan)
     first = -1
     for i in range(nf):
         c, a, b = _opposite(lf_v, fan[i], v)
@@ -2442,7 +2452,11 @@ def _lip_fan(lf_v, lf_alive, start, vf, since, nlf, v, fan, link):
                 return 0  # more than one fan
             first = i
     if first < 0:
-        return 0  # a closed fan: v is inside the tissue
+        if not closed:
+            return 0
+        first = 0
+    elif closed:
+        return 0
     h = fan[first]
     fan[first] = fan[0]
     fan[0] = h
@@ -2463,7 +2477,7 @@ def _lip_fan(lf_v, lf_alive, start, vf, since, nlf, v, fan, link):
         fan[i] = h
         c2, a2, b2 = _opposite(lf_v, fan[i], v)
         link[i + 1] = b2
-    if link[nf] == link[0]:
+    if (link[nf] == link[0]) != closed:
         return 0
     return nf
 
@@ -2508,19 +2522,21 @@ def _faces_on_edge(lf_v, fs, n, a, b):
 def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
               lf_changed, cnt, nf_before, start, vf, since, v, fan, nf, link, straight, flat, shrink_only, scratch_f,
               scratch_i, tri, fs):
-    """Drop local vertex v, whose open fan ``fan[:nf]`` has the polygon ``link[:nf + 1]`` around it, when its
-    faces come from one input face and lie in one plane, v lies on the straight line between the polygon's ends,
-    and the polygon's best triangulation has no smaller angle than the fan (or none under 3 degrees). Returns
-    whether it did."""
+    """Drop local vertex v, whose fan ``fan[:nf]`` has the polygon ``link[:nf + 1]`` around it, when its faces
+    come from one input face and lie in one plane, and the polygon's best triangulation has no smaller angle
+    than the fan (or none under 3 degrees). An open fan's v must lie on the straight line between the polygon's
+    ends; a closed fan's polygon ends where it began, and its triangulation must do better. Returns whether it
+    did."""
     origin = face_origin[cand[lf_root[fan[0]]]]
     for i in range(1, nf):
         if face_origin[cand[lf_root[fan[i]]]] != origin:
             return False
+    closed = link[nf] == link[0]
     pv = _pt(lv_pos, v)
     p0 = _pt(lv_pos, link[0])
     p1 = _pt(lv_pos, link[nf])
     d, t = _point_segment_dist(pv, p0, p1)
-    if d > straight or t <= 0.0 or t >= 1.0:
+    if not closed and (d > straight or t <= 0.0 or t >= 1.0):
         return False
     # the fan's plane and its smallest angle
     nx = 0.0
@@ -2541,7 +2557,7 @@ def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, l
     nx /= ln
     ny /= ln
     nz /= ln
-    if shrink_only and d > flat:
+    if shrink_only and not closed and d > flat:
         # the polygon's closing edge must pass on v's inner side: the tissue gives up the sliver between them
         # (the gap grows by it), and never reaches across v into the gap
         cr = _cross(p1, p0, pv)
@@ -2557,7 +2573,7 @@ def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, l
     fx = ny * ez - nz * ey
     fy = nz * ex - nx * ez
     fz = nx * ey - ny * ex
-    m = nf + 1
+    m = nf if closed else nf + 1  # a closed polygon's last corner is its first
     px = scratch_f[0]
     py = scratch_f[1]
     for i in range(m):
@@ -2569,7 +2585,7 @@ def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, l
         px[i] = x * ex + y * ey + z * ez
         py[i] = x * fx + y * fy + z * fz
     q_new = _best_triangulation(px, py, m, tri, scratch_f[2:], scratch_i, scratch_i[m:])
-    if q_new < min(q_old, _SIN_GOOD):
+    if q_new < min(q_old, _SIN_GOOD) or (closed and q_new <= q_old):
         return False
     nlf = cnt[1]
     if nlf + m - 2 > lf_v.shape[0]:
@@ -2582,24 +2598,32 @@ def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, l
             for e in range(3):
                 if tri[k, e] == i:
                     j = tri[k, (e + 1) % 3]
-                    if j - i != 1 and _faces_on_edge(lf_v, fs, n, x, link[j]) > 0:
+                    side = j - i == 1 or (closed and i - j == m - 1)
+                    if not side and _faces_on_edge(lf_v, fs, n, x, link[j]) > 0:
                         return False
-        if i == 0 or i == m - 1:
-            # an end of the polygon may not keep one face where it had more: that face would hang by one edge,
-            # and the next cut near it would cut it off (the fan's first and last faces are the only ones at its
-            # ends)
-            after = n - 1
-            for k in range(m - 2):
-                if tri[k, 0] == i or tri[k, 1] == i or tri[k, 2] == i:
-                    after += 1
-            if after < 2 and after < n:
+        # no corner may keep one face where it had more: that face would hang by one edge, and the next cut
+        # near it would cut it off
+        after = n
+        for j in range(nf):
+            if lf_v[fan[j], 0] == x or lf_v[fan[j], 1] == x or lf_v[fan[j], 2] == x:
+                after -= 1
+        for k in range(m - 2):
+            if tri[k, 0] == i or tri[k, 1] == i or tri[k, 2] == i:
+                after += 1
+        if after < 2 and after < n:
+            return False
+        # nor may the one face left have no neighbour (a fragment the tear cut out stays as it is)
+        if m == 3 and i == 0:
+            attached = False
+            for e in range(3 if closed else 2):
+                a = link[e]
+                b = link[(e + 1) % 3]
+                na = _faces_around(lf_v, lf_alive, start, vf, since, nlf, a, fs)
+                if _faces_on_edge(lf_v, fs, na, a, b) >= 2:
+                    attached = True
+            if not attached:
                 return False
-            # nor may the one face left have no neighbour (a fragment the tear cut out stays as it is)
-            if m == 3 and i == 0 and _faces_on_edge(lf_v, fs, n, x, link[1]) < 2:
-                n2 = _faces_around(lf_v, lf_alive, start, vf, since, nlf, link[2], fs)
-                if _faces_on_edge(lf_v, fs, n2, link[2], link[1]) < 2:
-                    return False
-                n = _faces_around(lf_v, lf_alive, start, vf, since, nlf, x, fs)
+            n = _faces_around(lf_v, lf_alive, start, vf, since, nlf, x, fs)
         if lv_glob[x] < 0:
             # a vertex this step made must keep a face the drops did not make: the record lists such faces first,
             # and a new vertex's first face is the one whose root it is interpolated in (by the particle map)
@@ -2699,7 +2723,7 @@ def _drop_straight_points(vertex_pos, face_vert, cand, face_origin, first_new, l
                 continue
             if not _all_faces_local(lv_pos, lv_glob, v, planes, boxes, nboxes, lo, hi, near):
                 continue
-            nf = _lip_fan(lf_v, lf_alive, start, vf, since, cnt[1], v, fan, link)
+            nf = _lip_fan(lf_v, lf_alive, start, vf, since, cnt[1], v, fan, link, lv_pos)
             if nf == 0:
                 continue
             if fs.shape[0] == 1:
