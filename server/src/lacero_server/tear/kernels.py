@@ -2520,7 +2520,7 @@ def _faces_on_edge(lf_v, fs, n, a, b):
 
 @njit(cache=True, nogil=True)
 def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
-              lf_changed, cnt, nf_before, start, vf, since, v, fan, nf, link, straight, flat, shrink_only, scratch_f,
+              lf_changed, cnt, start, vf, since, v, fan, nf, link, straight, flat, shrink_only, scratch_f,
               scratch_i, tri, fs):
     """Drop local vertex v, whose fan ``fan[:nf]`` has the polygon ``link[:nf + 1]`` around it, when its faces
     come from one input face and lie in one plane, and the polygon's best triangulation has no smaller angle
@@ -2630,7 +2630,7 @@ def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, l
             kept = False
             for r in range(n):
                 f = fs[r]
-                if f < nf_before:
+                if f < since:
                     inside_fan = False
                     for j in range(nf):
                         if fan[j] == f:
@@ -2692,8 +2692,9 @@ def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, l
 def _drop_straight_points(vertex_pos, face_vert, cand, face_origin, first_new, lv_pos, lv_glob, lf_v, lf_alive,
                           lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut, planes, boxes, nboxes, lo, hi,
                           near, straight, flat):
-    """Drop every point that only splits a straight stretch of a lip (see above), among the vertices of the
-    faces this step changed. Vertices of the tissue as the engine got it (slots under ``first_new``) stay."""
+    """Drop every point that only splits a straight stretch of a lip, and every point inside the tissue a
+    sliver is fanned to (see above), among the vertices of the faces this step changed and of its cut. Vertices
+    of the tissue as the engine got it (slots under ``first_new``) stay."""
     fan = np.empty(_MAX_LINK, np.int64)
     link = np.empty(_MAX_LINK + 1, np.int64)
     # scratch for _try_drop, made when a point first gets that far (most steps have none)
@@ -2701,7 +2702,7 @@ def _drop_straight_points(vertex_pos, face_vert, cand, face_origin, first_new, l
     scratch_i = np.empty((1, 1), np.int64)
     tri = np.empty((1, 3), np.int64)
     fs = np.empty(1, np.int64)
-    nf_before = cnt[1]  # faces from here on are the drops' own
+    since = cnt[1]  # faces from here on are the drops' own; those before are listed at each vertex (below)
     nlv = cnt[0]
     # first the vertices of faces the step changed (removed ones too) and of its cut (a cut vertex's first fan
     # keeps it, and may be a fan of faces the step left as they were), then those around each point dropped
@@ -2711,7 +2712,6 @@ def _drop_straight_points(vertex_pos, face_vert, cand, face_origin, first_new, l
         look[cut[k, 0]] = True
         look[cut[k, 1]] = True
     gone = np.zeros(nlv, np.bool_)
-    since = cnt[1]  # the faces listed at each vertex, and those the drops make after
     start, vf = _vertex_faces(lf_v, lf_alive, nlv, since)
     for _round in range(4):
         again = np.zeros(nlv, np.bool_)
@@ -2732,7 +2732,7 @@ def _drop_straight_points(vertex_pos, face_vert, cand, face_origin, first_new, l
                 tri = np.empty((_MAX_LINK - 1, 3), np.int64)
                 fs = np.empty(cnt[1], np.int64)  # faces at a vertex (drops leave fewer faces alive)
             if _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag,
-                         lf_bary, lf_changed, cnt, nf_before, start, vf, since, v, fan, nf, link, straight, flat,
+                         lf_bary, lf_changed, cnt, start, vf, since, v, fan, nf, link, straight, flat,
                          nboxes > 0, scratch_f, scratch_i, tri, fs):
                 dropped = True
                 gone[v] = True
