@@ -863,18 +863,22 @@ LIP_CHAIN = ["b0"] + [f"b{i + 1}" for i in range(len(LIP_XS))] + ["be"]
 
 
 def straight_lip(cap, origins=None, lift=0.0, closed=False):
-    """The piece above in the plane, each fan face its own root (faces an earlier step cut from one input face):
-    (loc, roots, lv_pos, ..., cnt, vertex_pos, face_vert, cand, face_origin). The points on the side were made by
-    earlier steps (slots from 100 on); ``lift`` moves b4 off the line, in snap caps."""
+    """The piece above in the plane: (loc, roots, lv_pos, ..., cnt, vertex_pos, face_vert, cand, face_origin).
+    The fan's faces left of b4 were cut from the face (b0, b4, P), those right of it from (b4, b_end, P), and
+    these two from one input face. The points on the side were made by earlier steps (slots from 100 on);
+    ``lift`` moves b4 off the line, in snap caps; ``origins`` gives each root's input face."""
     xy = dict(LIP_XY)
     xy["b4"] = (xy["b4"][0], lift)
-    fan = [(LIP_CHAIN[i], LIP_CHAIN[i + 1], "P") for i in range(len(LIP_CHAIN) - 1)]
+    n = len(LIP_CHAIN) - 1
+    roots = [("b0", "b4", "P"), ("b4", "be", "P")]
+    tris = [((LIP_CHAIN[i], LIP_CHAIN[i + 1], "P"), int(i >= 4)) for i in range(n)]
     if closed:  # the points lie inside the tissue: faces below them too, fanned to S
         xy["S"] = (3.0, -8.0)
-        fan += [(LIP_CHAIN[i + 1], LIP_CHAIN[i], "S") for i in range(len(LIP_CHAIN) - 1)]
-    tris = [((a, b, c), i) for i, (a, b, c) in enumerate(fan)] + [(("P", "be", "Q"), len(fan))]
-    roots = [t for t, _ in tris]
-    mesh = planar_local_mesh(xy, roots, tris, cap, changed=range(len(tris)), nv=24, nf=32)
+        roots += [("b4", "b0", "S"), ("be", "b4", "S")]
+        tris += [((LIP_CHAIN[i + 1], LIP_CHAIN[i], "S"), 2 + int(i >= 4)) for i in range(n)]
+    roots.append(("P", "be", "Q"))
+    tris.append((("P", "be", "Q"), len(roots) - 1))
+    mesh = planar_local_mesh(xy, roots, tris, cap, changed=range(len(roots)), nv=24, nf=32)
     loc, lv_pos, lv_glob = mesh[0], mesh[2], mesh[3]
     for g in LIP_CHAIN[1:-1]:
         lv_glob[loc[g]] = 100 + loc[g]
@@ -894,14 +898,16 @@ def drop_straight_points(cap, lip):
     planes = np.array([[0.0, 0.0, 1.0, 0.0]])
     kernels._drop_straight_points(vertex_pos, face_vert, cand, face_origin, 100, lv_pos, lv_glob, lf_v, lf_alive,
                                   lf_root, lf_tag, lf_bary, lf_changed, cnt, np.zeros((0, 3), np.int64), 0, planes,
-                                  np.zeros((0, 5)), 0, np.full(3, -1.0), np.full(3, 1.0), 3.0 * cap, cap, 0.02 * cap)
+                                  np.zeros((0, 5)), 0, np.full(3, -1.0), np.full(3, 1.0), 3.0 * cap, cap, 0.02 * cap,
+                                  kernels.BARY_OUT_RENORMALISED)
     return np.flatnonzero(lf_alive[:cnt[1]])
 
 
 def test_points_on_a_straight_lip_are_dropped():
     """The piece above: every point on the straight side is dropped. The piece is one face (b0, b_end, P) at
     1.76 degrees, beside the face across P's edge; no face under 1 degree is left. The new face's corners lie
-    outside its root, one of the fan's faces, in its plane: its coordinates there give their positions back."""
+    outside its root, (b0, b4, P) or (b4, b_end, P), in its plane: its coordinates there give their positions
+    back, and none is under -3 or over 4 (the limit for a tissue with normals)."""
     from lacero_server.tear import kernels
     cap = 1e-3
     lip = straight_lip(cap)
@@ -918,6 +924,8 @@ def test_points_on_a_straight_lip_are_dropped():
         root = vertex_pos[face_vert[lip[13][lf_root[f]]]]
         np.testing.assert_allclose(lf_bary[f] @ root, lv_pos[lf_v[f]], rtol=0, atol=1e-15)
         assert planar_area(lv_pos[lf_v[f]]) > 0
+        assert -3.0 <= lf_bary[f].min() and lf_bary[f].max() <= 4.0
+    assert min(lf_bary[f].min() for f in fa) < -0.5  # extrapolated
     _, count = edge_counts(lf_v[fa])
     assert count.max() <= 2
 
@@ -946,9 +954,8 @@ def test_points_off_a_straight_lip_or_between_input_faces_stay(case):
     """The same piece, with the fan's faces from two input faces, or b4 1.5 snap caps off the line: the points
     whose faces are not all from one input face, or that lie off the line between their neighbours, stay."""
     cap = 1e-3
-    nfan = len(LIP_CHAIN) - 1
     if case == "two input faces":
-        lip = straight_lip(cap, origins=[0] * 4 + [1] * (nfan - 4) + [1])
+        lip = straight_lip(cap, origins=[0, 1, 1])
     else:
         lip = straight_lip(cap, lift=1.5)
     loc = lip[0]

@@ -113,7 +113,8 @@ def test_many_small_steps_cut_the_same_line_as_one_step():
     # each cut may snap a crossing by up to the snap cap, in opposite directions
     assert nearest.max() <= 2 * e1.tol.snap_cap, "the one-step cut has crossings the 60-step cut lacks"
     # and the 60-step cut has hardly more points: those where one step ended and the next began inside an input
-    # face are dropped (82 and 85 lip vertices; 104 before points were dropped)
+    # face are dropped (82 and 85 lip vertices; 104 before points were dropped; the sheet has no normals, which
+    # would limit how far the faces written there may extrapolate)
     assert len(b2) <= len(b1) + 4
 
 
@@ -210,12 +211,12 @@ def test_grazing_blade_keeps_the_mesh_valid():
 RANDOM_MESHES = {"sphere": lambda: icosphere(3, 0.05), "creased": creased, "thin plate": thin_sheet}
 
 
-def random_strokes(mesh_fn, rng, width=0.0, strokes=6, results=None):
+def random_strokes(mesh_fn, rng, width=0.0, strokes=6, results=None, corner_attr=None):
     """Six straight strokes in 2 mm steps between random points, each with a random blade direction; each step's
     StepResult goes into ``results`` when a list is given."""
     pos, faces = mesh_fn()
     lo, hi = pos.min(0), pos.max(0)
-    mesh = TissueMesh(pos, faces)
+    mesh = TissueMesh(pos, faces, corner_attr)
     engine = TearEngine(mesh, width=width)
     for _ in range(strokes):
         a = lo + (hi - lo) * rng.uniform(0.2, 0.8, 3)
@@ -248,6 +249,31 @@ def test_random_strokes_keep_every_invariant():
 
 def new_slivers(mesh, pos, faces) -> int:
     return sliver_count(*live(mesh)) - sliver_count(pos, faces)
+
+
+def test_corner_normals_at_a_vertex_agree_after_random_strokes():
+    """A sphere's vertex normals as a per-corner attribute, torn by random strokes at both widths over eight
+    seeds: every corner at one vertex carries the same normal, within 0.1 degree (0.08 measured). Faces written
+    where a point was dropped take theirs from a root they may lie outside of: extrapolated renormalised
+    normals drift with the distance (1.25 degrees here before a tissue with normals limited it; 1e-6 before
+    points were dropped)."""
+    pos, faces = icosphere(3, 0.05)
+    normal = pos / np.linalg.norm(pos, axis=1, keepdims=True)
+    worst = 0.0
+    for seed in range(100, 108):
+        for width in (0.0, 0.002):
+            rng = np.random.default_rng(seed)
+            mesh, _, _, _ = random_strokes(lambda: (pos, faces), rng, width, corner_attr={"normal": normal[faces]})
+            alive = mesh.alive_faces()
+            corners = mesh.corner_attr["normal"][alive].reshape(-1, 3)
+            verts = mesh.face_vert[alive].ravel()
+            order = np.argsort(verts, kind="stable")
+            verts, corners = verts[order], corners[order]
+            first = corners[np.searchsorted(verts, verts)]  # the first corner listed at the same vertex
+            cos = np.einsum("ij,ij->i", corners, first) / (np.linalg.norm(corners, axis=1)
+                                                           * np.linalg.norm(first, axis=1))
+            worst = max(worst, float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))).max()))
+    assert worst < 0.1
 
 
 def shreds_afloat(mesh, results, faces_in, snap) -> int:

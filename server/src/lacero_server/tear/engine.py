@@ -19,7 +19,7 @@ from numba import njit
 
 from lacero_protocol.change import ChangeRecord
 
-from ..mesh.tissue import TissueMesh
+from ..mesh.tissue import SKIN_JOINTS, SKIN_WEIGHTS, UNIT_ATTRIBUTES, TissueMesh
 from ..tolerances import Tolerances
 from . import kernels
 from .blade import BoxEnd, PieceBuffers, StepPieces, step_pieces
@@ -127,6 +127,11 @@ class TearEngine:
         # vertex slots from here on are the tears' own; the input face each face slot was cut from
         self._first_new = mesh.vertex_count
         self._origin = np.arange(mesh.face_capacity, dtype=np.int32)
+        # faces written where a point is dropped extrapolate their corners from a root: exact for linear
+        # attributes, close for renormalised ones, so the latter limit how far
+        renormalised = any(name in UNIT_ATTRIBUTES or name in (SKIN_JOINTS, SKIN_WEIGHTS)
+                           for name in mesh.corner_attr)
+        self._bary_out = kernels.BARY_OUT_RENORMALISED if renormalised else math.inf
         #: extra reach of grid queries: how far vertices may have moved since their faces were entered
         self.grid_slack = 0.0
 
@@ -203,7 +208,7 @@ class TearEngine:
             kernels.plan_step(m.vertex_pos, m.face_vert, cand, pieces.planes, pieces.cons, pieces.ncons,
                               pieces.boxes, pieces.box_cons, pieces.nbox_cons, len(pieces.boxes), pieces.lo,
                               pieces.hi, tol.snap_base, tol.snap_rel, tol.snap_cap, tol.plane, self._vmap,
-                              self._origin, self._first_new,
+                              self._origin, self._first_new, self._bary_out,
                               self._out_vpos[:need], self._out_fvert[: 4 * need], self._out_froot[: 4 * need],
                               self._out_fbary[: 4 * need], self._out_removed[: 4 * need],
                               self._out_lip_v[: 2 * need], self._out_lip_dir[: 2 * need], self._counts)

@@ -2323,10 +2323,16 @@ def _split_fans(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, cut, ncut, pla
 # the tissue (a tip of a cut that did not split there, a point of an earlier pass), whose faces come from one
 # input face and lie in one plane, is dropped too where a face around it is under 1 degree and the polygon's
 # best triangulation is better. The new faces' corners lie in the plane of their root, within that input
-# face, possibly outside the root itself.
+# face, possibly outside the root itself (limited by bary_out, below).
 
 _MAX_LINK = 24  # most faces around a point the pass drops
 _BARY_IN = 1e-9  # how far outside its root (in barycentric terms) a corner this step made may lie
+# How far outside its root a corner may lie, where the tissue carries normals or skin weights (plan_step's
+# bary_out; no limit otherwise): extrapolating from a root's corners is exact for attributes linear across the
+# input face, but renormalised normals and top-4 skin weights drift with the distance. On a coarse sphere's
+# vertex normals, corners at one vertex disagreed by up to 1.25 degrees with no limit, 0.08 with this one; a
+# straight stroke in 60 steps keeps 116 lip vertices instead of 85, for one step's 82.
+BARY_OUT_RENORMALISED = 3.0
 
 
 @njit(cache=True, nogil=True)
@@ -2520,8 +2526,8 @@ def _faces_on_edge(lf_v, fs, n, a, b):
 
 @njit(cache=True, nogil=True)
 def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
-              lf_changed, cnt, start, vf, since, v, fan, nf, link, straight, flat, shrink_only, scratch_f,
-              scratch_i, tri, fs):
+              lf_changed, cnt, start, vf, since, v, fan, nf, link, straight, flat, shrink_only, bary_out,
+              scratch_f, scratch_i, tri, fs):
     """Drop local vertex v, whose fan ``fan[:nf]`` has the polygon ``link[:nf + 1]`` around it, when its faces
     come from one input face and lie in one plane, and the polygon's best triangulation has no smaller angle
     than the fan (or none under 3 degrees). An open fan's v must lie on the straight line between the polygon's
@@ -2664,11 +2670,12 @@ def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, l
                 if lv_glob[x] < 0 and out > _BARY_IN:
                     worst = np.inf
                     break
+                out = max(out, max(bary[0], max(bary[1], bary[2])) - 1.0)
                 worst = max(worst, out)
             if worst < best_out:
                 best_out = worst
                 best_r = i
-        if best_r < 0:
+        if best_r < 0 or best_out > bary_out:
             return False
         troot[k] = fan[best_r]
     for i in range(nf):
@@ -2691,7 +2698,7 @@ def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, l
 @njit(cache=True, nogil=True)
 def _drop_straight_points(vertex_pos, face_vert, cand, face_origin, first_new, lv_pos, lv_glob, lf_v, lf_alive,
                           lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut, planes, boxes, nboxes, lo, hi,
-                          near, straight, flat):
+                          near, straight, flat, bary_out):
     """Drop every point that only splits a straight stretch of a lip, and every point inside the tissue a
     sliver is fanned to (see above), among the vertices of the faces this step changed and of its cut. Vertices
     of the tissue as the engine got it (slots under ``first_new``) stay."""
@@ -2733,7 +2740,7 @@ def _drop_straight_points(vertex_pos, face_vert, cand, face_origin, first_new, l
                 fs = np.empty(cnt[1], np.int64)  # faces at a vertex (drops leave fewer faces alive)
             if _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag,
                          lf_bary, lf_changed, cnt, start, vf, since, v, fan, nf, link, straight, flat,
-                         nboxes > 0, scratch_f, scratch_i, tri, fs):
+                         nboxes > 0, bary_out, scratch_f, scratch_i, tri, fs):
                 dropped = True
                 gone[v] = True
                 for i in range(nf + 1):
@@ -3403,7 +3410,7 @@ def _keep_faces_attached(lv_pos, lv_glob, lf_v, lf_alive, cnt, cut, ncut_box, pl
 
 @njit(cache=True, nogil=True)
 def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons, nbox_cons, nboxes, lo, hi,
-              snap_base, snap_rel, snap_cap, snap_plane, vmap, face_origin, first_new,
+              snap_base, snap_rel, snap_cap, snap_plane, vmap, face_origin, first_new, bary_out,
               out_vpos, out_fvert, out_froot, out_fbary, out_removed, out_lip_v, out_lip_dir, counts):
     """Plan one tear step on the candidate faces ``cand`` (alive face slots).
 
@@ -3420,6 +3427,8 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
         vmap: int32 (V,) scratch, all -1 on entry and on return.
         face_origin: int32 (F,) the input face each face slot was cut from (see :func:`_drop_straight_points`).
         first_new: vertex slots from here on were made by tears; those under it are never dropped.
+        bary_out: how far outside its root (in barycentric coordinates) a corner of a face written where a point
+            is dropped may lie (:data:`BARY_OUT_RENORMALISED` for a tissue with normals or skin weights).
         out_*: output buffers, sized by the caller for this step (the local mesh is sized like them, so
             oversized buffers cost time). New vertices are referred to as -(k + 1) in ``out_fvert``.
         counts: int64 (N_COUNTS,) filled with the counts and the status.
@@ -3567,7 +3576,7 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
 
     _drop_straight_points(vertex_pos, face_vert, cand, face_origin, first_new, lv_pos, lv_glob, lf_v, lf_alive,
                           lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut_box[0], planes, boxes, nboxes, lo,
-                          hi, near, snap_cap, 0.1 * snap_base)
+                          hi, near, snap_cap, 0.1 * snap_base, bary_out)
 
     # Emit. New local vertices get output numbers in creation order; only referenced ones are kept.
     nlv = cnt[0]
