@@ -276,6 +276,34 @@ def test_corner_normals_at_a_vertex_agree_after_random_strokes():
     assert worst < 0.1
 
 
+def test_corner_skin_weights_at_a_vertex_agree_after_random_strokes():
+    """Skin weights over four joints that vary linearly across the sphere, torn by random strokes: with no more
+    than four influences nothing is cut off, so interpolation is linear and every corner at one vertex carries
+    the same weights, also on faces written where a point was dropped, whose corners extrapolate."""
+    pos, faces = icosphere(3, 0.05)
+    u = pos / np.linalg.norm(pos, axis=1, keepdims=True)
+    weights = np.stack([0.25 + 0.2 * u[:, 0], 0.25 - 0.2 * u[:, 0], 0.25 + 0.2 * u[:, 1], 0.25 - 0.2 * u[:, 1]], 1)
+    joints = np.broadcast_to(np.arange(4), (len(faces), 3, 4)).copy()
+    outside = 0
+    for seed in range(100, 104):
+        for width in (0.0, 0.002):
+            results = []
+            mesh, _, _, _ = random_strokes(lambda: (pos, faces), np.random.default_rng(seed), width, results=results,
+                                           corner_attr={"joints": joints, "weights": weights[faces]})
+            outside += sum(int((r.record.face_bary < -1e-9).sum()) for r in results)
+            alive = mesh.alive_faces()
+            verts = mesh.face_vert[alive].ravel()
+            w = mesh.corner_attr["weights"][alive].reshape(-1, 4)
+            j = mesh.corner_attr["joints"][alive].reshape(-1, 4)
+            order = np.argsort(j, axis=1, kind="stable")  # the same joint in the same column
+            w = np.take_along_axis(w, order, axis=1)
+            np.testing.assert_array_equal(np.take_along_axis(j, order, axis=1), np.broadcast_to(np.arange(4), j.shape))
+            by = np.argsort(verts, kind="stable")
+            first = w[by][np.searchsorted(verts[by], verts[by])]
+            assert np.abs(w[by] - first).max() < 1e-9
+    assert outside > 0  # some corners did extrapolate
+
+
 def shreds_afloat(mesh, results, faces_in, snap) -> int:
     """Faces afloat (no edge shared) beyond the input's, less the fragments a width-0 cut freed: a fragment has a
     corner more than two snaps off the plane of the step that wrote it (the cut went through its old face). A
