@@ -2406,20 +2406,7 @@ def _lip_fan(lf_v, lf_alive, start, vf, since, nlf, v, fan, link, lv_pos):
     go to ``fan`` and the polygon around v to ``link`` (the fan's first face's next corner after v, then every
     face's last corner; a closed fan, around a vertex inside the tissue, ends where it began). Returns the
     number of faces; 0 when they are not one fan, too many, or a closed fan without a face under 1 degree."""
-    nf = 0
-    for r in range(start[v], start[v + 1]):
-        h = vf[r]
-        if lf_alive[h]:
-            if nf >= _MAX_LINK:
-                return 0
-            fan[nf] = h
-            nf += 1
-    for h in range(since, nlf):
-        if lf_alive[h] and (lf_v[h, 0] == v or lf_v[h, 1] == v or lf_v[h, 2] == v):
-            if nf >= _MAX_LINK:
-                return 0
-            fan[nf] = h
-            nf += 1
+    nf = _faces_around(lf_v, lf_alive, start, vf, since, nlf, v, fan)
     if nf < 2:
         return 0
     # a closed fan (v inside the tissue, as most vertices are) has the same corners after v as before it
@@ -2500,15 +2487,19 @@ def _mark_corners(lf_v, sel, nlf, out):
 @njit(cache=True, nogil=True)
 def _faces_around(lf_v, lf_alive, start, vf, since, nlf, x, out):
     """The alive faces at local vertex x into ``out``: those :func:`_vertex_faces` listed, and those made since
-    (faces ``since`` to ``nlf``). Returns their number."""
+    (faces ``since`` to ``nlf``). Returns their number; 0 when there are more than ``out`` holds."""
     n = 0
     for r in range(start[x], start[x + 1]):
         f = vf[r]
         if lf_alive[f]:
+            if n >= out.shape[0]:
+                return 0
             out[n] = f
             n += 1
     for f in range(since, nlf):
         if lf_alive[f] and (lf_v[f, 0] == x or lf_v[f, 1] == x or lf_v[f, 2] == x):
+            if n >= out.shape[0]:
+                return 0
             out[n] = f
             n += 1
     return n
@@ -2596,6 +2587,17 @@ def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, l
     nlf = cnt[1]
     if nlf + m - 2 > lf_v.shape[0]:
         return False
+    if m == 3:
+        # the one face left may not have no neighbour (a fragment the tear cut out stays as it is)
+        attached = False
+        for e in range(3 if closed else 2):
+            a = link[e]
+            b = link[(e + 1) % 3]
+            na = _faces_around(lf_v, lf_alive, start, vf, since, nlf, a, fs)
+            if _faces_on_edge(lf_v, fs, na, a, b) >= 2:
+                attached = True
+        if not attached:
+            return False
     for i in range(m):
         x = link[i]
         n = _faces_around(lf_v, lf_alive, start, vf, since, nlf, x, fs)
@@ -2605,7 +2607,7 @@ def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, l
                 if tri[k, e] == i:
                     j = tri[k, (e + 1) % 3]
                     side = j - i == 1 or (closed and i - j == m - 1)
-                    if not side and _faces_on_edge(lf_v, fs, n, x, link[j]) > 0:
+                    if not side and _has_edge_among(lf_v, fs, n, x, link[j]):
                         return False
         # no corner may keep one face where it had more: that face would hang by one edge, and the next cut
         # near it would cut it off
@@ -2618,18 +2620,6 @@ def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, l
                 after += 1
         if after < 2 and after < n:
             return False
-        # nor may the one face left have no neighbour (a fragment the tear cut out stays as it is)
-        if m == 3 and i == 0:
-            attached = False
-            for e in range(3 if closed else 2):
-                a = link[e]
-                b = link[(e + 1) % 3]
-                na = _faces_around(lf_v, lf_alive, start, vf, since, nlf, a, fs)
-                if _faces_on_edge(lf_v, fs, na, a, b) >= 2:
-                    attached = True
-            if not attached:
-                return False
-            n = _faces_around(lf_v, lf_alive, start, vf, since, nlf, x, fs)
         if lv_glob[x] < 0:
             # a vertex this step made must keep a face the drops did not make: the record lists such faces first,
             # and a new vertex's first face is the one whose root it is interpolated in (by the particle map)
@@ -3237,6 +3227,16 @@ def _open_among(vertex_pos, face_vert, queried, lo, hi, ga, gb):
 
 
 @njit(cache=True, nogil=True)
+def _none_beyond(vertex_pos, face_vert, queried, lv_pos, lv_glob, u, v, planes, boxes, nboxes, lo, hi, near):
+    """Whether local edge {u, v}, with no local face across, has none at all: every face at one of its ends is
+    local (:func:`_all_faces_local`: a face across would be one of them), or the input has no other face at
+    that edge (:func:`_open_among`)."""
+    return _all_faces_local(lv_pos, lv_glob, u, planes, boxes, nboxes, lo, hi, near) \
+        or _all_faces_local(lv_pos, lv_glob, v, planes, boxes, nboxes, lo, hi, near) \
+        or _open_among(vertex_pos, face_vert, queried, lo, hi, lv_glob[u], lv_glob[v])
+
+
+@njit(cache=True, nogil=True)
 def _remove_shreds(vertex_pos, face_vert, queried, lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, gone, ngone,
                    planes, boxes, nboxes, lo, hi, near):
     """Remove every face the gap left with no neighbour. Where the tissue's surface lies within the plane snap
@@ -3245,8 +3245,7 @@ def _remove_shreds(vertex_pos, face_vert, queried, lv_pos, lv_glob, lf_v, lf_ali
 
     A shred is an alive face with a face of ``gone[:ngone]`` (the faces this gap removed) across one of its
     edges and no alive face across any: each of its other edges has a removed face across it, or none at all
-    where every face at one of the edge's ends is known to be local (:func:`_all_faces_local`: a face across
-    would be one of them), or where the input has no other face at that edge (:func:`_open_among`). Only faces with
+    (:func:`_none_beyond`). Only faces with
     two corners at removed faces are looked at, and only faces at an edge's end are searched for its partner."""
     if ngone == 0:
         return
@@ -3278,26 +3277,13 @@ def _remove_shreds(vertex_pos, face_vert, queried, lv_pos, lv_glob, lf_v, lf_ali
                         break
             if across:
                 lost = True
-            elif not (_all_faces_local(lv_pos, lv_glob, u, planes, boxes, nboxes, lo, hi, near)
-                      or _all_faces_local(lv_pos, lv_glob, v, planes, boxes, nboxes, lo, hi, near)) \
-                    and not _open_among(vertex_pos, face_vert, queried, lo, hi, lv_glob[u], lv_glob[v]):
+            elif not _none_beyond(vertex_pos, face_vert, queried, lv_pos, lv_glob, u, v, planes, boxes, nboxes, lo,
+                                  hi, near):
                 shred = False
                 break
         if shred and lost:
             lf_alive[f] = False
             lf_changed[f] = True
-
-
-@njit(cache=True, nogil=True)
-def _is_open(vertex_pos, face_vert, queried, lv_pos, lv_glob, lf_v, lf_alive, start, vf, u, v, planes, boxes, nboxes,
-             lo, hi, near):
-    """Whether local edge u -> v has no alive face across: none among the local faces, which hold every face
-    there when all faces at one of its ends are local, or none in the input (see :func:`_remove_shreds`)."""
-    if _partner_at(lf_v, lf_alive, start, vf, u, v) >= 0:
-        return False
-    return _all_faces_local(lv_pos, lv_glob, u, planes, boxes, nboxes, lo, hi, near) \
-        or _all_faces_local(lv_pos, lv_glob, v, planes, boxes, nboxes, lo, hi, near) \
-        or _open_among(vertex_pos, face_vert, queried, lo, hi, lv_glob[u], lv_glob[v])
 
 
 @njit(cache=True, nogil=True)
@@ -3323,8 +3309,8 @@ def _shave_caps(vertex_pos, face_vert, queried, lv_pos, lv_glob, lf_v, lf_alive,
         d, t = _point_segment_dist(_pt(lv_pos, x), _pt(lv_pos, u), _pt(lv_pos, w))
         if d > snap_cap or t <= 0.0 or t >= 1.0:
             continue
-        if not _is_open(vertex_pos, face_vert, queried, lv_pos, lv_glob, lf_v, lf_alive, start, vf, u, w, planes,
-                        boxes, nboxes, lo, hi, near):
+        if _partner_at(lf_v, lf_alive, start, vf, u, w) >= 0 or not _none_beyond(
+                vertex_pos, face_vert, queried, lv_pos, lv_glob, u, w, planes, boxes, nboxes, lo, hi, near):
             continue
         if not _all_faces_local(lv_pos, lv_glob, x, planes, boxes, nboxes, lo, hi, near):
             continue
