@@ -979,9 +979,9 @@ def shave(cap, xy=SHAVE_XY, tris=SHAVE_TRIS):
         planar_local_mesh(xy, [t for t, _ in tris], tris, cap, changed=())
     lv_glob[:] = -1  # made by the step: every face at them is local
     box = np.array([[0.0, 1.0, 0.0, -1.0 * cap, 1.0 * cap]])  # the gap's slab below AB (unused here)
-    kernels._shave_caps(np.zeros((1, 3)), np.zeros((1, 3), np.int32), np.zeros(0, np.int32), lv_pos, lv_glob, lf_v,
-                        lf_alive, lf_changed, cnt, box[:, :4], box, 1, np.full(3, -1.0), np.full(3, 1.0), 3 * cap,
-                        cap)
+    kernels._shave_caps(np.zeros((1, 3)), np.zeros((1, 3), np.int32), np.zeros(0, np.int32), np.zeros(0, np.int32),
+                        lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, box[:, :4], box, 1, np.full(3, -1.0),
+                        np.full(3, 1.0), 3 * cap, cap)
     return loc, lv_pos, lf_v, lf_alive, lf_changed, cnt
 
 
@@ -1002,13 +1002,85 @@ def test_a_cap_on_the_gaps_side_with_its_apex_inside_the_tissue_goes_with_the_ga
     assert count.max() <= 2
 
 
-@pytest.mark.parametrize("case", ["apex on the boundary", "apex beyond a snap cap", "long edge inside"])
-def test_a_cap_is_not_shaved_where_that_would_pinch_the_boundary_or_reach_too_far(case):
+def manifold_fans(lf_v, faces):
+    """Per vertex of ``faces``, how many fans (faces joined across the edges at it they share) it has."""
+    out = {}
+    for x in {int(v) for v in lf_v[faces].ravel()}:
+        at = [f for f in faces if x in lf_v[f]]
+        fan = {f: f for f in at}
+
+        def find(f):
+            while fan[f] != f:
+                f = fan[f]
+            return f
+        for f in at:
+            for g in at:
+                if f < g and len(set(lf_v[f]) & set(lf_v[g])) == 2:
+                    fan[find(g)] = find(f)
+        out[x] = len({find(f) for f in at})
+    return out
+
+
+@pytest.mark.parametrize("case", ["ear", "pinch"])
+def test_a_cap_whose_apex_lies_on_a_boundary_goes_and_leaves_no_two_boundaries_touching(case):
+    """The apex X on a boundary too: beside it ("ear": XA has nothing across, so A is the tip of a spike the cap
+    is), or away from the cap ("pinch": X's faces meet it from two sides of a notch between E and F, the gap's
+    rim passing within a snap of an older hole's). The cap goes either way; in the pinch X gets a second vertex,
+    at the same place, for one of the two fans left, so that every vertex keeps one fan of faces."""
+    cap = 1e-3
+    xy = dict(SHAVE_XY)
+    if case == "ear":
+        tris = SHAVE_TRIS[:3]
+    else:
+        xy.update(E=(8.0, 8.0), F=(3.0, 8.0))
+        tris = SHAVE_TRIS[:2] + [(("C", "E", "X"), 2), (("D", "A", "X"), 3), (("F", "D", "X"), 4)]
+    loc, lv_pos, lf_v, lf_alive, lf_changed, cnt = shave(cap, xy, tris)
+    assert not lf_alive[0] and lf_changed[0]
+    left = np.flatnonzero(lf_alive[:cnt[1]])
+    assert len(left) == len(tris) - 1
+    assert set(manifold_fans(lf_v, left).values()) == {1}
+    _, count = edge_counts(lf_v[left])
+    assert count.max() <= 2
+    if case == "ear":
+        assert cnt[0] == len(xy) and not lf_changed[1:3].any()  # A is left with no face; no vertex added
+    else:
+        assert cnt[0] == len(xy) + 1
+        y = cnt[0] - 1
+        np.testing.assert_array_equal(lv_pos[y], lv_pos[loc["X"]])
+        at_x = {int(f) for f in left if loc["X"] in lf_v[f]}
+        at_y = {int(f) for f in left if y in lf_v[f]}
+        assert len(at_x) == len(at_y) == 2 and at_x | at_y == set(left.tolist())
+
+
+@pytest.mark.parametrize("closed", [True, False])
+def test_a_cap_whose_apex_has_faces_the_step_does_not_see_goes_only_where_its_fan_is_closed(closed):
+    """X an existing vertex off the gap's slab (not all its faces are local): face CDX is only in the tissue, met
+    by the query box but not copied. The cap goes where every edge at X has two faces, counted over the local
+    faces and those; with DAX gone too, X lies on a boundary away from the cap, and the step cannot tell its
+    fans apart, so the cap stays."""
+    from lacero_server.tear import kernels
+    cap = 1e-3
+    tris = [SHAVE_TRIS[0], SHAVE_TRIS[1]] + ([(SHAVE_TRIS[3][0], 2)] if closed else [])
+    loc, _, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt = \
+        planar_local_mesh(SHAVE_XY, [t for t, _ in tris], tris, cap, changed=())
+    vertex_pos = lv_pos[:len(SHAVE_XY)].copy()
+    face_vert = np.array([[loc[g] for g in t] for t, _ in tris] + [[loc[g] for g in SHAVE_TRIS[2][0]]], np.int32)
+    queried = np.arange(len(face_vert), dtype=np.int32)
+    cand = queried[:-1]  # CDX is not local
+    box = np.array([[0.0, 1.0, 0.0, -1.0 * cap, 1.0 * cap]])  # the slab y in [-2, 0] snap caps: X (y = 0.1) is off it
+    assert not kernels._all_faces_local(lv_pos, lv_glob, loc["X"], box[:, :4], box, 1, np.full(3, -1.0),
+                                        np.full(3, 1.0), 0.0)
+    kernels._shave_caps(vertex_pos, face_vert, queried, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt,
+                        box[:, :4], box, 1, np.full(3, -1.0), np.full(3, 1.0), 0.0, cap)
+    assert lf_alive[0] != closed and lf_changed[0] == closed
+    assert lf_alive[1:len(tris)].all() and not lf_changed[1:].any() and cnt[0] == len(SHAVE_XY)
+
+
+@pytest.mark.parametrize("case", ["apex beyond a snap cap", "long edge inside"])
+def test_a_cap_is_not_shaved_where_that_would_reach_too_far(case):
     cap = 1e-3
     xy, tris = dict(SHAVE_XY), list(SHAVE_TRIS)
-    if case == "apex on the boundary":
-        tris = tris[:3]  # X already has two boundary edges: taking the cap would touch two boundaries at X
-    elif case == "apex beyond a snap cap":
+    if case == "apex beyond a snap cap":
         xy.update(B=(300.0, 0.0), C=(300.0, 6.0), X=(150.0, 1.15))  # 0.44 degrees at A, 1.15 snap caps off AB
     else:
         xy["E"] = (6.0, -6.0)

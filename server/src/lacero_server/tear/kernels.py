@@ -3208,15 +3208,21 @@ def _all_faces_local(lv_pos, lv_glob, v, planes, boxes, nboxes, lo, hi, near):
 
 
 @njit(cache=True, nogil=True)
+def _in_box(vertex_pos, g, lo, hi):
+    for k in range(3):
+        if vertex_pos[g, k] < lo[k] or vertex_pos[g, k] > hi[k]:
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
 def _open_among(vertex_pos, face_vert, queried, lo, hi, ga, gb):
-    """Whether the input edge {ga, gb} has at most one face: both ends lie in the query box, so every face at
-    them is among the ``queried`` faces (all that met the box, before plan_step kept those near the planes)."""
+    """Whether the input edge {ga, gb} has at most one face: an end lies in the query box, so every face at it
+    is among the ``queried`` faces (all that met the box, before plan_step kept those near the planes)."""
     if ga < 0 or gb < 0:
         return False
-    for k in range(3):
-        if vertex_pos[ga, k] < lo[k] or vertex_pos[ga, k] > hi[k] or vertex_pos[gb, k] < lo[k] \
-                or vertex_pos[gb, k] > hi[k]:
-            return False
+    if not (_in_box(vertex_pos, ga, lo, hi) or _in_box(vertex_pos, gb, lo, hi)):
+        return False
     n = 0
     for r in range(queried.shape[0]):
         f = queried[r]
@@ -3287,13 +3293,105 @@ def _remove_shreds(vertex_pos, face_vert, queried, lv_pos, lv_glob, lf_v, lf_ali
 
 
 @njit(cache=True, nogil=True)
-def _shave_caps(vertex_pos, face_vert, queried, lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, planes, boxes,
-                nboxes, lo, hi, near, snap_cap):
+def _fans_at(lf_v, lf_alive, start, vf, x, fs, lab):
+    """The fans of alive faces at local vertex x (faces joined across the edges at x they share): the faces go
+    into ``fs``, each one's fan (0, 1, ...) into ``lab``. Returns (faces, fans)."""
+    n = 0
+    for r in range(start[x], start[x + 1]):
+        g = vf[r]
+        if lf_alive[g] and _corner_of(lf_v, g, x) >= 0:
+            fs[n] = g
+            lab[n] = -1
+            n += 1
+    nfan = 0
+    for i in range(n):
+        if lab[i] >= 0:
+            continue
+        lab[i] = nfan
+        grew = True
+        while grew:  # a fan has few faces: sweep until no face joins
+            grew = False
+            for j in range(n):
+                if lab[j] != nfan:
+                    continue
+                for k in range(n):
+                    if lab[k] < 0:
+                        c, a, b = _opposite(lf_v, fs[j], x)
+                        if _edge_corner(lf_v, fs[k], x, a) >= 0 or _edge_corner(lf_v, fs[k], b, x) >= 0:
+                            lab[k] = nfan
+                            grew = True
+        nfan += 1
+    return n, nfan
+
+
+@njit(cache=True, nogil=True)
+def _closed_fan(vertex_pos, face_vert, queried, cand, lv_glob, lf_v, lf_alive, start, vf, x, lo, hi):
+    """Whether every edge at local vertex x, an existing vertex in the query box, has two faces: the local ones
+    at x (:func:`_vertex_faces`' start, vf) and the ``queried`` faces at it that are not among the ``cand``
+    copied into the local mesh. Vertices are told apart by their global number, or by their local one if new."""
+    g = lv_glob[x]
+    if g < 0 or not _in_box(vertex_pos, g, lo, hi):
+        return False
+    nb = np.empty(2 * (start[x + 1] - start[x] + queried.shape[0]), np.int64)
+    n = 0
+    for r in range(start[x], start[x + 1]):
+        h = vf[r]
+        c, a, b = _opposite(lf_v, h, x)
+        if lf_alive[h] and c >= 0:
+            nb[n] = lv_glob[a] if lv_glob[a] >= 0 else -(a + 1)
+            nb[n + 1] = lv_glob[b] if lv_glob[b] >= 0 else -(b + 1)
+            n += 2
+    for r in range(queried.shape[0]):
+        q = queried[r]
+        c = -1
+        for i in range(3):
+            if face_vert[q, i] == g:
+                c = i
+        if c < 0:
+            continue
+        seen = False
+        for k in range(cand.shape[0]):
+            if cand[k] == q:
+                seen = True
+                break
+        if not seen:
+            nb[n] = face_vert[q, (c + 1) % 3]
+            nb[n + 1] = face_vert[q, (c + 2) % 3]
+            n += 2
+    for i in range(n):
+        k = 0
+        for j in range(n):
+            if nb[j] == nb[i]:
+                k += 1
+        if k != 2:
+            return False
+    return n > 0
+
+
+@njit(cache=True, nogil=True)
+def _has_local_neighbour(lf_v, lf_alive, start, vf, g):
+    """Whether local face g shares an edge with an alive local face."""
+    for j in range(3):
+        if _partner_at(lf_v, lf_alive, start, vf, lf_v[g, j], lf_v[g, (j + 1) % 3]) >= 0:
+            return True
+    return False
+
+
+@njit(cache=True, nogil=True)
+def _shave_caps(vertex_pos, face_vert, queried, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, planes,
+                boxes, nboxes, lo, hi, near, snap_cap):
     """Beside a gap, remove every cap under 1 degree whose long edge lies on the tissue's boundary and whose
-    apex lies within a snap cap of it, inside the tissue: the gap takes the sliver, and the apex joins its edge.
-    No flip can mend such a cap (nothing lies across its long edge) and no point inside it can. The apex must be
-    inside the tissue (every edge at it has a face across), so that it leaves no two boundaries touching there."""
+    apex lies within a snap cap of it: the gap takes the sliver, and the apex joins its edge. No flip can mend
+    such a cap (nothing lies across its long edge) and no point inside it can. Where the apex also lies on a
+    boundary (the gap's rim passing within a snap of an older hole's, or of the tissue's edge), taking the cap
+    would leave two boundaries touching at it: the apex then gets one vertex per fan of faces left around it,
+    at the same place, as a width-0 tear's lips do. An apex with faces the step does not see (an older vertex
+    away from the gap) must have a closed fan (:func:`_closed_fan`): taking the cap opens it. A face across the
+    cap's short edges must keep a neighbour. Returns 0, or FULL_VERTICES when no vertex was left for a fan (the
+    cap is kept then)."""
     start, vf = _vertex_faces(lf_v, lf_alive, cnt[0], cnt[1])
+    fs = np.empty(0, np.int64)
+    lab = np.empty(0, np.int64)
     for f in range(cnt[1]):
         if not lf_alive[f]:
             continue
@@ -3312,20 +3410,41 @@ def _shave_caps(vertex_pos, face_vert, queried, lv_pos, lv_glob, lf_v, lf_alive,
         if _partner_at(lf_v, lf_alive, start, vf, u, w) >= 0 or not _none_beyond(
                 vertex_pos, face_vert, queried, lv_pos, lv_glob, u, w, planes, boxes, nboxes, lo, hi, near):
             continue
-        if not _all_faces_local(lv_pos, lv_glob, x, planes, boxes, nboxes, lo, hi, near):
+        local = _all_faces_local(lv_pos, lv_glob, x, planes, boxes, nboxes, lo, hi, near)
+        if not local and not _closed_fan(vertex_pos, face_vert, queried, cand, lv_glob, lf_v, lf_alive, start, vf, x,
+                                         lo, hi):
             continue
-        inside = True
-        for r in range(start[x], start[x + 1]):
-            g = vf[r]
-            if not lf_alive[g]:
-                continue
-            c, a, b = _opposite(lf_v, g, x)
-            if _partner_at(lf_v, lf_alive, start, vf, x, a) < 0 or _partner_at(lf_v, lf_alive, start, vf, b, x) < 0:
-                inside = False
-                break
-        if inside:
-            lf_alive[f] = False
-            lf_changed[f] = True
+        m = start[x + 1] - start[x]
+        if fs.shape[0] < m:
+            fs = np.empty(2 * m, np.int64)
+            lab = np.empty(2 * m, np.int64)
+        lf_alive[f] = False
+        n, nfan = _fans_at(lf_v, lf_alive, start, vf, x, fs, lab)
+        afloat = False
+        if not local:
+            # a closed fan opened: one fan, through faces the step does not see, and a face across a short edge
+            # keeps the one across its other edge at x
+            nfan = 1
+        else:
+            for j in range(3):  # a face across the cap's short edges must keep a neighbour the step can see
+                g = _partner_at(lf_v, lf_alive, start, vf, lf_v[f, j], lf_v[f, (j + 1) % 3])
+                if g >= 0 and not _has_local_neighbour(lf_v, lf_alive, start, vf, g):
+                    afloat = True
+        if n == 0 or afloat or cnt[0] + nfan - 1 > lv_pos.shape[0]:
+            lf_alive[f] = True  # the apex or a face would be left alone, or no vertex is left for a fan
+            if n > 0 and not afloat:
+                return FULL_VERTICES
+            continue
+        lf_changed[f] = True
+        for k in range(1, nfan):
+            y = _new_vertex(lv_pos, lv_glob, cnt, lv_pos[x])
+            for j in range(n):
+                if lab[j] == k:
+                    lf_v[fs[j], _corner_of(lf_v, fs[j], x)] = y
+                    lf_changed[fs[j]] = True
+        if nfan > 1:  # the faces at x changed
+            start, vf = _vertex_faces(lf_v, lf_alive, cnt[0], cnt[1])
+    return 0
 
 
 @njit(cache=True, nogil=True)
@@ -3557,8 +3676,11 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
         if r < 0:
             counts[STATUS] = r
             return
-        _shave_caps(vertex_pos, face_vert, queried, lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, planes, boxes,
-                    nboxes, lo, hi, near, snap_cap)
+        r = _shave_caps(vertex_pos, face_vert, queried, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt,
+                        planes, boxes, nboxes, lo, hi, near, snap_cap)
+        if r < 0:
+            counts[STATUS] = r
+            return
 
     _drop_straight_points(vertex_pos, face_vert, cand, face_origin, first_new, lv_pos, lv_glob, lf_v, lf_alive,
                           lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut_box[0], planes, boxes, nboxes, lo,
