@@ -353,7 +353,7 @@ def _cache_state(directory: Path) -> dict:
 
 def _warm_up_subprocess(env=None) -> dict:
     t0 = time.perf_counter()
-    r = subprocess.run([sys.executable, "-c", WARMUP_CMD], capture_output=True, text=True, env=env, timeout=300)
+    r = subprocess.run([sys.executable, "-c", WARMUP_CMD], capture_output=True, text=True, env=env, timeout=1800)
     wall = (time.perf_counter() - t0) * 1e3
     if r.returncode != 0:
         raise RuntimeError(f"warm_up subprocess failed ({r.returncode}): {r.stderr.strip()[-2000:]}")
