@@ -3191,9 +3191,8 @@ def _all_faces_local(lv_pos, lv_glob, v, planes, boxes, nboxes, lo, hi, near):
     it."""
     if lv_glob[v] < 0:
         return True
-    for k in range(3):
-        if lv_pos[v, k] < lo[k] or lv_pos[v, k] > hi[k]:
-            return False
+    if not _in_box(lv_pos, v, lo, hi):
+        return False
     if nboxes == 0:
         for p in range(planes.shape[0]):
             sv = planes[p, 0] * lv_pos[v, 0] + planes[p, 1] * lv_pos[v, 1] + planes[p, 2] * lv_pos[v, 2] \
@@ -3209,6 +3208,7 @@ def _all_faces_local(lv_pos, lv_glob, v, planes, boxes, nboxes, lo, hi, near):
 
 @njit(cache=True, nogil=True)
 def _in_box(vertex_pos, g, lo, hi):
+    """Whether point g of ``vertex_pos`` lies in the box [lo, hi]."""
     for k in range(3):
         if vertex_pos[g, k] < lo[k] or vertex_pos[g, k] > hi[k]:
             return False
