@@ -165,7 +165,8 @@ def cmd_demo(args) -> int:
     args.out_dir.mkdir(parents=True, exist_ok=True)
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     print(f"starting lacero-server on {endpoint} (peer to peer, loopback, no router); its first start ever "
-          "compiles the tear and soft-body kernels (1 to 5 minutes on two cores), later starts take about 1 s ...", flush=True)
+          "compiles the tear and soft-body kernels (1 to 5 minutes on two cores), later starts take about 1 s ...",
+          flush=True)
     log_path = args.out_dir / "demo_server.log"
     t0 = time.perf_counter()
     with open(log_path, "w") as log_file:
