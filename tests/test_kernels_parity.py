@@ -25,9 +25,33 @@ def test_grid_query_matches_brute_force_box_overlap():
         c = rng.uniform(-0.06, 0.06, 3)
         h = rng.uniform(0.0, 0.02, 3)
         lo, hi = c - h, c + h
+        if rng.random() < 0.3:  # a blade reaching far past the tissue on one axis (the cells there are skipped)
+            axis = rng.integers(3)
+            lo[axis], hi[axis] = (-1e9, hi[axis]) if rng.random() < 0.5 else (lo[axis], 1e30)
         n = grid.query(mesh.vertex_pos, mesh.face_vert, mesh.face_alive, lo, hi, out)
         expect = np.flatnonzero(np.all(fhi >= lo, axis=1) & np.all(flo <= hi, axis=1))
         assert sorted(out[:n].tolist()) == expect.tolist()
+
+
+def test_grid_finds_faces_entered_beyond_its_first_extent():
+    """Faces inserted after the build, outside every cell the build used, are found; an empty grid finds
+    nothing."""
+    pos, faces = icosphere(2, 0.05)
+    far = pos + np.array([0.3, -0.2, 0.1])  # a second sphere, well away from the first
+    mesh = TissueMesh(np.vstack([pos, far]), np.vstack([faces, faces + len(pos)]))
+    alive = mesh.face_alive.copy()
+    mesh.face_alive[len(faces):] = False
+    grid = FaceGrid(mesh.vertex_pos, mesh.face_vert, mesh.face_alive, cell=0.01)
+    mesh.face_alive[:] = alive
+    grid.insert(mesh.vertex_pos, mesh.face_vert, mesh.face_alive, np.arange(len(faces), 2 * len(faces), dtype=np.int32))
+    out = np.empty(2 * len(faces), np.int32)
+    n = grid.query(mesh.vertex_pos, mesh.face_vert, mesh.face_alive, np.full(3, -1.0), np.full(3, 1.0), out)
+    assert sorted(out[:n].tolist()) == list(range(2 * len(faces)))
+    n = grid.query(mesh.vertex_pos, mesh.face_vert, mesh.face_alive, far.min(axis=0), far.max(axis=0), out)
+    assert sorted(out[:n].tolist()) == list(range(len(faces), 2 * len(faces)))
+    mesh.face_alive[:] = False
+    empty = FaceGrid(mesh.vertex_pos, mesh.face_vert, mesh.face_alive, cell=0.01)
+    assert empty.query(mesh.vertex_pos, mesh.face_vert, mesh.face_alive, np.full(3, -1.0), np.full(3, 1.0), out) == 0
 
 
 def reference_chords(pos, faces, plane, cons):
@@ -1089,3 +1113,20 @@ def test_a_cap_is_not_shaved_where_that_would_reach_too_far(case):
     from lacero_server.tear import kernels
     assert kernels._sin_min_angle(*lv_pos[lf_v[0]]) < kernels._SIN_1DEG  # a cap all the same
     assert lf_alive[:len(tris)].all() and not lf_changed.any()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_blade_segment_matches_rotating_the_blade_by_the_quaternion(seed):
+    """blade_segment writes out R(q)'s second column; quat_rotate is the obvious rotation it must agree with,
+    for unit and non-unit quaternions (normalised first) far from and near the identity."""
+    from lacero_server.tear.blade import blade_segment, quat_rotate
+
+    rng = np.random.default_rng(seed)
+    for _ in range(200):
+        q = rng.normal(size=4) * 10.0 ** rng.uniform(-6, 6)
+        p, length = rng.normal(size=3), rng.uniform(0.01, 2.0)
+        tip, end = blade_segment(tuple(p), tuple(q), length)
+        want = np.asarray(quat_rotate(q / np.linalg.norm(q), (0.0, length, 0.0)))
+        assert np.array_equal(tip, p)
+        np.testing.assert_allclose(end - p, want, rtol=0, atol=1e-12 * length)
+        assert abs(np.linalg.norm(end - p) - length) <= 1e-12 * length

@@ -15,6 +15,7 @@ up to the mitre is removed with this step.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,9 +29,10 @@ MAX_PIECES = 9
 def quat_rotate(q, v) -> tuple[float, float, float]:
     """Rotate v by the unit quaternion q = (x, y, z, w): v + 2w (u x v) + 2 u x (u x v), with u = (x, y, z).
 
-    Plain float arithmetic: on 3-vectors numpy's call overhead would cost more than the math."""
-    x, y, z, w = (float(c) for c in q)
-    vx, vy, vz = (float(c) for c in v)
+    Plain float arithmetic: on 3-vectors numpy's call overhead would cost more than the math. The obvious form
+    that :func:`blade_segment`'s written-out column is tested against."""
+    x, y, z, w = map(float, q)
+    vx, vy, vz = map(float, v)
     tx = 2.0 * (y * vz - z * vy)
     ty = 2.0 * (z * vx - x * vz)
     tz = 2.0 * (x * vy - y * vx)
@@ -41,13 +43,17 @@ def blade_segment(p, q, blade_length: float) -> tuple[np.ndarray, np.ndarray]:
     """Tip and end of the blade for pose (p, q): the end is p + R(q) (0, blade_length, 0).
 
     q need not be unit length; it is normalised here (a zero quaternion is rejected at the edges)."""
-    qx, qy, qz, qw = (float(c) for c in q)
+    qx, qy, qz, qw = map(float, q)
     scale = max(abs(qx), abs(qy), abs(qz), abs(qw))
     qx, qy, qz, qw = qx / scale, qy / scale, qz / scale, qw / scale
-    n = (qx * qx + qy * qy + qz * qz + qw * qw) ** 0.5
-    r = quat_rotate((qx / n, qy / n, qz / n, qw / n), (0.0, blade_length, 0.0))
-    px, py, pz = (float(c) for c in p)
-    return np.array((px, py, pz)), np.array((px + r[0], py + r[1], pz + r[2]))
+    n = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+    x, y, z, w = qx / n, qy / n, qz / n, qw / n
+    # R(q) (0, L, 0), written out: the second column of the rotation matrix, times L
+    r0 = 2.0 * (x * y - w * z) * blade_length
+    r1 = (1.0 - 2.0 * (x * x + z * z)) * blade_length
+    r2 = 2.0 * (y * z + w * x) * blade_length
+    px, py, pz = map(float, p)
+    return np.array((px, py, pz)), np.array((px + r0, py + r1, pz + r2))
 
 
 @njit(cache=True, nogil=True)
@@ -323,15 +329,32 @@ class PieceBuffers:
         self.box_cons = np.zeros((2, MAX_CONSTRAINTS, 4))
         self.nbox_cons = np.zeros(2, np.int64)
         self.lo, self.hi, self.normal, self.motion = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+        self._views: dict[tuple[int, int], tuple] = {}  # (pieces, boxes) -> views of the used rows, made once
+
+    def used(self, npieces: int, nboxes: int) -> tuple:
+        """Views of the rows in use: planes, cons, ncons, boxes, box_cons, nbox_cons."""
+        views = self._views.get((npieces, nboxes))
+        if views is None:
+            views = (self.planes[:npieces], self.cons[:npieces], self.ncons[:npieces], self.boxes[:nboxes],
+                     self.box_cons[:nboxes], self.nbox_cons[:nboxes])
+            self._views[npieces, nboxes] = views
+        return views
+
+
+def new_box_end() -> BoxEnd:
+    """Room for what :func:`step_pieces` passes from one box to the next."""
+    return BoxEnd(np.empty(4), np.empty(4), np.empty(4), np.empty(4), np.empty((2, 3)))
 
 
 def step_pieces(tip0, end0, tip1, end1, width: float, prev: BoxEnd | None, motion_tol: float,
-                margin: float, buffers: PieceBuffers | None = None) -> StepPieces | None:
+                margin: float, buffers: PieceBuffers | None = None, box_end: BoxEnd | None = None
+                ) -> StepPieces | None:
     """Cut pieces of the step between two active blade samples; None when the blade swept nothing.
 
-    The returned arrays are views into ``buffers`` (fresh ones if not given): valid until the next call."""
+    The returned arrays are views into ``buffers`` (fresh ones if not given): valid until the next call. For a
+    width > 0, the box's end goes to ``box_end`` (fresh if not given), which must not be ``prev``."""
     b = buffers or PieceBuffers()
-    nxt = BoxEnd(np.empty(4), np.empty(4), np.empty(4), np.empty(4), np.empty((2, 3))) if width > 0 else _NO_PREV
+    nxt = (box_end or new_box_end()) if width > 0 else _NO_PREV
     p = prev or _NO_PREV
     npieces, nboxes = pieces_kernel(
         tip0, end0, tip1, end1, float(width), prev is not None, p.plane, p.tip_con, p.end_con, p.cap_con,
@@ -339,6 +362,4 @@ def step_pieces(tip0, end0, tip1, end1, width: float, prev: BoxEnd | None, motio
         b.normal, b.motion, nxt.plane, nxt.tip_con, nxt.end_con, nxt.cap_con, nxt.corners)
     if npieces == 0:
         return None
-    return StepPieces(b.planes[:npieces], b.cons[:npieces], b.ncons[:npieces], b.boxes[:nboxes],
-                      b.box_cons[:nboxes], b.nbox_cons[:nboxes], b.lo, b.hi, nxt if width > 0 else None,
-                      b.normal, b.motion)
+    return StepPieces(*b.used(npieces, nboxes), b.lo, b.hi, nxt if width > 0 else None, b.normal, b.motion)

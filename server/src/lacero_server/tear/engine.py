@@ -22,7 +22,7 @@ from lacero_protocol.change import ChangeRecord
 from ..mesh.tissue import SKIN_JOINTS, SKIN_WEIGHTS, UNIT_ATTRIBUTES, TissueMesh
 from ..tolerances import Tolerances
 from . import kernels
-from .blade import BoxEnd, PieceBuffers, StepPieces, step_pieces
+from .blade import BoxEnd, PieceBuffers, StepPieces, new_box_end, step_pieces
 from .grid import FaceGrid
 
 log = logging.getLogger(__name__)
@@ -42,10 +42,12 @@ class _Stroke:
     prev: BladeSample
     index: int
     box_end: BoxEnd | None = None
+    spare: BoxEnd | None = None  # where the next box's end goes (a width > 0 keeps two and swaps them)
     length: float = 0.0
 
 
 _NO_LIPS = (np.zeros(0, np.int32), np.zeros((0, 3)))
+_OUT_MIN = 64  # the smallest output buffers plan_step is given (a power of two)
 
 
 @dataclass
@@ -115,7 +117,7 @@ class TearEngine:
         self._vmap = np.full(mesh.vertex_capacity, -1, np.int32)
         self._cand = np.empty(1024, np.int32)
         self._out_cap = 0
-        self._alloc_out(4096)
+        self._alloc_out(_OUT_MIN * 16)
         # one stroke per blade (key), so several tools can tear the same mesh at once
         self._strokes: dict[object, _Stroke] = {}
         self._stroke_count = 0
@@ -145,6 +147,7 @@ class TearEngine:
         self._out_lip_v = np.empty(2 * cap, np.int64)
         self._out_lip_dir = np.empty((2 * cap, 3))
         self._counts = np.zeros(kernels.N_COUNTS, np.int64)
+        self._views: dict[int, tuple] = {}
 
     # -- public ----------------------------------------------------------------------------------------------
 
@@ -169,12 +172,14 @@ class TearEngine:
             return StepResult(ChangeRecord.empty(self.mesh.version), 0)
         prev = stroke.prev
         margin = 2.0 * self.tol.snap_cap + 1e-9 * self.tol.extent
+        if self.width > 0 and stroke.spare is None:
+            stroke.spare = new_box_end()
         pieces = step_pieces(prev.tip, prev.end, sample.tip, sample.end, self.width, stroke.box_end,
-                             self.tol.motion, margin, self._pieces)
+                             self.tol.motion, margin, self._pieces, stroke.spare)
         if pieces is None:  # a blade that did not move: keep tearing from where it was
             return StepResult(ChangeRecord.empty(self.mesh.version), 0)
         stroke.prev = sample
-        stroke.box_end = pieces.box_end
+        stroke.box_end, stroke.spare = pieces.box_end, stroke.box_end
         u0 = stroke.length
         mx, my, mz = pieces.motion.tolist()
         stroke.length += math.sqrt(mx * mx + my * my + mz * mz)
@@ -199,63 +204,60 @@ class TearEngine:
             return StepResult(ChangeRecord.empty(m.version), 0)
         if len(self._vmap) < m.vertex_capacity:
             self._vmap = np.full(m.vertex_capacity, -1, np.int32)
-        # Buffers are sized for this step (the kernel sizes its local mesh like them) and doubled on overflow.
-        need = 8 * len(cand) + 64
+        # Buffers are sized for this step (the kernel sizes its local mesh like them) and doubled on overflow;
+        # the sizes are powers of two, so their views are made once each.
+        need = _OUT_MIN
+        while need < 8 * len(cand) + 64:
+            need *= 2
         tol = self.tol
         while True:
-            if need > self._out_cap:
-                self._alloc_out(need)
+            out = self._out_views(need)
             kernels.plan_step(m.vertex_pos, m.face_vert, cand, pieces.planes, pieces.cons, pieces.ncons,
                               pieces.boxes, pieces.box_cons, pieces.nbox_cons, len(pieces.boxes), pieces.lo,
                               pieces.hi, tol.snap_base, tol.snap_rel, tol.snap_cap, tol.plane, self._vmap,
-                              self._origin, self._first_new, self._bary_out,
-                              self._out_vpos[:need], self._out_fvert[: 4 * need], self._out_froot[: 4 * need],
-                              self._out_fbary[: 4 * need], self._out_removed[: 4 * need],
-                              self._out_lip_v[: 2 * need], self._out_lip_dir[: 2 * need], self._counts)
-            status = int(self._counts[kernels.STATUS])
-            if status == kernels.OK:
+                              self._origin, self._first_new, self._bary_out, *out, self._counts)
+            c = self._counts.tolist()
+            if c[kernels.STATUS] == kernels.OK:
                 break
             need *= 2
-        c = self._counts
-        nnew, nout, nrem, nlip = (int(c[kernels.N_NEW_VERTICES]), int(c[kernels.N_FACES_OUT]),
-                                  int(c[kernels.N_REMOVED]), int(c[kernels.N_LIPS]))
-        defects = int(c[kernels.N_DEFECTS])
+        nnew, nout, nrem, nlip, defects = (c[kernels.N_NEW_VERTICES], c[kernels.N_FACES_OUT], c[kernels.N_REMOVED],
+                                           c[kernels.N_LIPS], c[kernels.N_DEFECTS])
         self.defects += defects
         if nout == 0 and nrem == 0:
             return StepResult(ChangeRecord.empty(m.version), defects)
         base = m.vertex_count - 1  # the kernel numbers its k-th new vertex -k-1; it goes to slot base + 1 + k
-        fv, froot, removed, root_corners, removed_corners = number_kernel(
-            self._out_fvert[:nout], self._out_froot[:nout], self._out_removed[:nrem], base, m.face_vert)
-        record = ChangeRecord(
-            version=m.version + 1,
-            vertex_ids=m.reserve_vertices(nnew),
-            vertex_pos=self._out_vpos[:nnew].copy(),
-            face_removed=removed,
-            face_ids=m.reserve_faces(nout, removed),
-            face_vert=fv,
-            face_root=froot,
-            face_bary=self._out_fbary[:nout].copy(),
-        )
-        fids = record.face_ids
-        origin = self._origin[froot]
-        m.apply(record)
-        if len(self._origin) < m.face_capacity:
-            grown = np.arange(m.face_capacity, dtype=np.int32)
+        fids = m.reserve_faces(nout, self._out_removed[:nrem])
+        if m.face_high + nout > len(self._origin):  # the slots may lie beyond the mesh's capacity until applied
+            grown = np.arange(max(m.face_high + nout, m.face_capacity), dtype=np.int32)
             grown[: len(self._origin)] = self._origin
             self._origin = grown
-        self._origin[fids] = origin
+        vids, vpos, fv, froot, fbary, removed, root_corners, removed_corners, lip_slots = number_kernel(
+            out[0], out[1], out[2], out[3], out[4], out[5], nnew, nout, nrem, nlip, base, m.face_vert,
+            self._origin, fids)
+        record = ChangeRecord(m.version + 1, vids, vpos, removed, fids, fv, froot, fbary)
+        m.apply(record)
         self.grid.insert(m.vertex_pos, m.face_vert, m.face_alive, fids)
-        lip_slots, lip_dirs = _NO_LIPS
+        lip_dirs = _NO_LIPS[1]
         if nlip:
-            lv = self._out_lip_v[:nlip]
-            lip_slots = np.empty(nlip, np.int32)
-            slot_kernel(lv, base, lip_slots)
             lip_dirs = self._out_lip_dir[:nlip].copy()
             if self.record_lips:
                 self._lips.append((lip_slots, lip_dirs, stroke, (0.5 * (prev.tip + prev.end),
                                                                  pieces.motion.copy(), u0)))
         return StepResult(record, defects, root_corners, removed_corners, lip_slots, lip_dirs, stroke,
                           (prev.tip, prev.end, sample.end, sample.tip, pieces.normal.copy()))
+
+    def _out_views(self, need: int) -> tuple:
+        """plan_step's output buffers for a step of size ``need`` (grown when too small), as views made once per
+        size: slicing costs about as much as the kernel call's argument checks."""
+        views = self._views.get(need)
+        if views is None:
+            if need > self._out_cap:
+                self._alloc_out(need)
+            views = (self._out_vpos[:need], self._out_fvert[: 4 * need], self._out_froot[: 4 * need],
+                     self._out_fbary[: 4 * need], self._out_removed[: 4 * need], self._out_lip_v[: 2 * need],
+                     self._out_lip_dir[: 2 * need])
+            self._views[need] = views
+        return views
 
     def rebuild_grid(self) -> None:
         """Re-enter every face at its current position (after the tissue moved) and reset the slack."""
@@ -315,36 +317,46 @@ def _slot(v, base):
 
 
 @njit(cache=True, nogil=True)
-def slot_kernel(local, base, out):
-    """Vertex slots (see :func:`_slot`) of a step's output vertices ``local``."""
-    for i in range(local.shape[0]):
-        out[i] = _slot(local[i], base)
-
-
-@njit(cache=True, nogil=True)
-def number_kernel(out_fvert, out_froot, out_removed, base, face_vert):
-    """The plan's faces in the record's terms, in one pass: corners as vertex slots (see :func:`_slot`),
-    roots and removed faces as int32, and the corners the roots and the removed faces have now (before the
-    record is applied)."""
-    nout = out_fvert.shape[0]
-    nrem = out_removed.shape[0]
+def number_kernel(out_vpos, out_fvert, out_froot, out_fbary, out_removed, out_lip_v, nnew, nout, nrem, nlip, base,
+                  face_vert, face_origin, face_ids):
+    """The plan's output in the record's terms, in one pass, as arrays of their own: the new vertices' slots
+    and positions; the written faces' corners as vertex slots (see :func:`_slot`), roots and barycentric
+    coordinates; the removed faces; the corners the roots and the removed faces have now (before the record is
+    applied); the lip vertices' slots. Also enters the input face each written face was cut from in
+    ``face_origin`` at its slot ``face_ids`` (every root's entry is read before any is written)."""
+    vids = np.empty(nnew, np.int32)
+    vpos = np.empty((nnew, 3))
+    for i in range(nnew):
+        vids[i] = base + 1 + i
+        for k in range(3):
+            vpos[i, k] = out_vpos[i, k]
     fv = np.empty((nout, 3), np.int32)
     froot = np.empty(nout, np.int32)
+    fbary = np.empty((nout, 3, 3))
     root_corners = np.empty((nout, 3), np.int32)
-    removed = np.empty(nrem, np.int32)
-    removed_corners = np.empty((nrem, 3), np.int32)
+    origin = np.empty(nout, np.int32)
     for i in range(nout):
         r = out_froot[i]
         froot[i] = r
+        origin[i] = face_origin[r]
         for k in range(3):
             fv[i, k] = _slot(out_fvert[i, k], base)
             root_corners[i, k] = face_vert[r, k]
+            for j in range(3):
+                fbary[i, k, j] = out_fbary[i, k, j]
+    for i in range(nout):
+        face_origin[face_ids[i]] = origin[i]
+    removed = np.empty(nrem, np.int32)
+    removed_corners = np.empty((nrem, 3), np.int32)
     for i in range(nrem):
         f = out_removed[i]
         removed[i] = f
         for k in range(3):
             removed_corners[i, k] = face_vert[f, k]
-    return fv, froot, removed, root_corners, removed_corners
+    lip_slots = np.empty(nlip, np.int32)
+    for i in range(nlip):
+        lip_slots[i] = _slot(out_lip_v[i], base)
+    return vids, vpos, fv, froot, fbary, removed, root_corners, removed_corners, lip_slots
 
 
 def timed_steps(engine: TearEngine, samples) -> list[float]:

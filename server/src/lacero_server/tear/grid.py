@@ -2,9 +2,10 @@
 
 Each face is entered in every cell its bounding box overlaps. Cells hash into a fixed table of buckets with
 chained entries in flat arrays, so a query costs in proportion to the cells it covers and the faces in them,
-not to the mesh. Faces that die stay in their chains until the next rebuild and are filtered out at query
-time (alive mask and an exact box test); new faces are appended between steps. When the entry pool is full
-the grid rebuilds itself from the alive faces.
+not to the mesh; cells beyond every face entered are not looked at (a blade may reach far past the tissue).
+Faces that die stay in their chains until the next rebuild and are filtered out at query time (alive mask and
+an exact box test); new faces are appended between steps. When the entry pool is full the grid rebuilds itself
+from the alive faces.
 """
 
 from __future__ import annotations
@@ -19,8 +20,16 @@ def _bucket(i, j, k, nbuckets):
 
 
 @njit(cache=True, nogil=True)
-def grid_insert(vertex_pos, face_vert, faces, origin, inv_cell, head, entry_face, entry_next, nentries):
-    """Enter ``faces`` into the grid. Returns the new entry count, or -1 if the entry pool is full."""
+def _cell(x, inv_cell):
+    """The index of the cell that holds offset x from the grid's origin (clamped far beyond any tissue, where a
+    query box may reach: a float past int64's range does not convert)."""
+    return np.int64(np.floor(min(max(x * inv_cell, -1e18), 1e18)))
+
+
+@njit(cache=True, nogil=True)
+def grid_insert(vertex_pos, face_vert, faces, origin, inv_cell, head, entry_face, entry_next, nentries, cells):
+    """Enter ``faces`` into the grid. Returns the new entry count, or -1 if the entry pool is full. ``cells``
+    (int64 (2, 3): lowest and highest cell index per axis of any face entered so far) grows to take them in."""
     nb = head.shape[0]
     n = nentries
     for q in range(faces.shape[0]):
@@ -36,12 +45,18 @@ def grid_insert(vertex_pos, face_vert, faces, origin, inv_cell, head, entry_face
             hi1 = max(hi1, vertex_pos[v, 1])
             lo2 = min(lo2, vertex_pos[v, 2])
             hi2 = max(hi2, vertex_pos[v, 2])
-        i0 = np.int64(np.floor((lo0 - origin[0]) * inv_cell))
-        i1 = np.int64(np.floor((hi0 - origin[0]) * inv_cell))
-        j0 = np.int64(np.floor((lo1 - origin[1]) * inv_cell))
-        j1 = np.int64(np.floor((hi1 - origin[1]) * inv_cell))
-        k0 = np.int64(np.floor((lo2 - origin[2]) * inv_cell))
-        k1 = np.int64(np.floor((hi2 - origin[2]) * inv_cell))
+        i0 = _cell(lo0 - origin[0], inv_cell)
+        i1 = _cell(hi0 - origin[0], inv_cell)
+        j0 = _cell(lo1 - origin[1], inv_cell)
+        j1 = _cell(hi1 - origin[1], inv_cell)
+        k0 = _cell(lo2 - origin[2], inv_cell)
+        k1 = _cell(hi2 - origin[2], inv_cell)
+        cells[0, 0] = min(cells[0, 0], i0)
+        cells[1, 0] = max(cells[1, 0], i1)
+        cells[0, 1] = min(cells[0, 1], j0)
+        cells[1, 1] = max(cells[1, 1], j1)
+        cells[0, 2] = min(cells[0, 2], k0)
+        cells[1, 2] = max(cells[1, 2], k1)
         for i in range(i0, i1 + 1):
             for j in range(j0, j1 + 1):
                 for k in range(k0, k1 + 1):
@@ -57,20 +72,23 @@ def grid_insert(vertex_pos, face_vert, faces, origin, inv_cell, head, entry_face
 
 @njit(cache=True, nogil=True)
 def grid_query(vertex_pos, face_vert, face_alive, lo, hi, origin, inv_cell, head, entry_face, entry_next,
-               stamp, stamp_value, out, slack):
+               stamp, stamp_value, out, slack, cells):
     """Alive faces whose bounding box meets the box [lo, hi]. Returns how many were written to ``out``
     (-1 if ``out`` is too small). ``stamp`` (one int per face slot) marks faces already seen in this query.
     ``slack`` widens the cells searched (not the box test): faces whose vertices moved up to that far since
-    they were entered are still found.
+    they were entered are still found. Only the cells within ``cells`` (see :func:`grid_insert`) are looked
+    at: no face was entered beyond them (a blade reaching far past the tissue costs nothing there).
     """
     nb = head.shape[0]
-    i0 = np.int64(np.floor((lo[0] - slack - origin[0]) * inv_cell))
-    i1 = np.int64(np.floor((hi[0] + slack - origin[0]) * inv_cell))
-    j0 = np.int64(np.floor((lo[1] - slack - origin[1]) * inv_cell))
-    j1 = np.int64(np.floor((hi[1] + slack - origin[1]) * inv_cell))
-    k0 = np.int64(np.floor((lo[2] - slack - origin[2]) * inv_cell))
-    k1 = np.int64(np.floor((hi[2] + slack - origin[2]) * inv_cell))
     n = 0
+    if cells[0, 0] > cells[1, 0]:
+        return n  # nothing entered
+    i0 = max(cells[0, 0], _cell(lo[0] - slack - origin[0], inv_cell))
+    i1 = min(cells[1, 0], _cell(hi[0] + slack - origin[0], inv_cell))
+    j0 = max(cells[0, 1], _cell(lo[1] - slack - origin[1], inv_cell))
+    j1 = min(cells[1, 1], _cell(hi[1] + slack - origin[1], inv_cell))
+    k0 = max(cells[0, 2], _cell(lo[2] - slack - origin[2], inv_cell))
+    k1 = min(cells[1, 2], _cell(hi[2] + slack - origin[2], inv_cell))
     for i in range(i0, i1 + 1):
         for j in range(j0, j1 + 1):
             for k in range(k0, k1 + 1):
@@ -99,6 +117,12 @@ def grid_query(vertex_pos, face_vert, face_alive, lo, hi, origin, inv_cell, head
     return n
 
 
+def _no_cells() -> np.ndarray:
+    """The cell range of a grid with no face in it (lowest above highest)."""
+    lim = np.iinfo(np.int64)
+    return np.array([[lim.max] * 3, [lim.min] * 3], np.int64)
+
+
 class FaceGrid:
     """Spatial index of a mesh's faces. The caller keeps it current with :meth:`insert` after each change."""
 
@@ -125,18 +149,20 @@ class FaceGrid:
             self.entry_face = np.empty(cap, np.int32)
             self.entry_next = np.empty(cap, np.int64)
         self.nentries = 0
+        self.cells = _no_cells()
         if getattr(self, "stamp", None) is None or len(self.stamp) < face_vert.shape[0]:
             self.stamp = np.zeros(face_vert.shape[0], np.int64)
             self._stamp_value = 0
         n = grid_insert(vertex_pos, face_vert, faces, self.origin, self.inv_cell, self.head,
-                        self.entry_face, self.entry_next, 0)
+                        self.entry_face, self.entry_next, 0, self.cells)
         if n < 0:  # very large faces relative to the cell: grow the pool and try once more
             cap = len(self.entry_face)
             self.entry_face = np.empty(cap * 8, np.int32)
             self.entry_next = np.empty(cap * 8, np.int64)
             self.head[:] = -1
+            self.cells = _no_cells()
             n = grid_insert(vertex_pos, face_vert, faces, self.origin, self.inv_cell, self.head,
-                            self.entry_face, self.entry_next, 0)
+                            self.entry_face, self.entry_next, 0, self.cells)
             if n < 0:
                 raise ValueError("mesh faces are too large for the grid cell; choose a larger cell")
         self.nentries = n
@@ -147,7 +173,7 @@ class FaceGrid:
             grown[: len(self.stamp)] = self.stamp
             self.stamp = grown
         n = grid_insert(vertex_pos, face_vert, faces, self.origin, self.inv_cell, self.head,
-                        self.entry_face, self.entry_next, self.nentries)
+                        self.entry_face, self.entry_next, self.nentries, self.cells)
         if n < 0:
             self.rebuild(vertex_pos, face_vert, face_alive)
         else:
@@ -158,4 +184,5 @@ class FaceGrid:
         how far vertices may have moved since their faces were entered."""
         self._stamp_value += 1
         return grid_query(vertex_pos, face_vert, face_alive, lo, hi, self.origin, self.inv_cell, self.head,
-                          self.entry_face, self.entry_next, self.stamp, self._stamp_value, out, float(slack))
+                          self.entry_face, self.entry_next, self.stamp, self._stamp_value, out, float(slack),
+                          self.cells)
