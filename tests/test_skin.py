@@ -241,6 +241,18 @@ def test_a_torn_skinned_glb_keeps_everything_and_still_animates(tmp_path, name):
     # weights: at most 4 influences, summing to 1
     np.testing.assert_allclose(b.weights.sum(axis=1), 1.0, atol=1e-6)
     assert ((b.weights > 0).sum(axis=1) <= 4).all() and (b.weights >= 0).all()
+    # no more positions with more than one set of influences than the input had (none, for these models): the
+    # copies of a vertex the file holds move together, so the torn model animates without cracks
+    def split_influences(m):
+        dense = np.zeros((len(m.positions), int(m.joints.max()) + 1))
+        np.add.at(dense, (np.repeat(np.arange(len(m.positions)), 4), m.joints.ravel().astype(np.int64)),
+                  m.weights.ravel())
+        sets = {}
+        for i in range(len(m.positions)):
+            sets.setdefault(tuple(np.round(m.positions[i], 6)), set()).add(tuple(np.round(dense[i], 4)))
+        return sum(len(v) > 1 for v in sets.values())
+
+    assert split_influences(b) <= split_influences(a)
     # the untouched vertices skin exactly as before, at any frame of the clip (a file may hold copies of one
     # position with different influences, so a vertex is matched by its position and its weights)
     def key(m, i):

@@ -304,6 +304,56 @@ def test_corner_skin_weights_at_a_vertex_agree_after_random_strokes():
     assert outside > 0  # some corners did extrapolate
 
 
+def test_skin_influences_stay_one_per_vertex_with_more_joints_than_four():
+    """Eight joints, each vertex with its four strongest: interpolating top-4 influences from different roots
+    (or extrapolating them where a point was dropped) would give one vertex's corners different influences, a
+    crack once the torn model animates (0.1 of the weight on this sphere, 0.24 on CesiumMan). Influences are
+    kept per vertex: every corner at a vertex carries the same ones, an input vertex keeps the input's exactly,
+    and a new vertex has those interpolated, with the record's coordinates, at its first written corner."""
+    from lacero_server.mesh.tissue import interpolate_skin_reference
+
+    pos, faces = icosphere(3, 0.05)
+    u = pos / np.linalg.norm(pos, axis=1, keepdims=True)
+    cube = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) / math.sqrt(3.0)
+    raw = np.exp(4.0 * u @ cube.T)
+    top = np.argsort(-raw, axis=1)[:, :4]
+    vw = np.take_along_axis(raw, top, axis=1)
+    vw /= vw.sum(axis=1, keepdims=True)
+    for seed in range(100, 103):
+        for width in (0.0, 0.002):
+            rng = np.random.default_rng(seed)
+            mesh = TissueMesh(pos, faces, {"joints": top[faces].astype(np.int64), "weights": vw[faces]})
+            engine = TearEngine(mesh, width=width)
+            lo, hi = pos.min(0), pos.max(0)
+            for _ in range(6):
+                a, b = lo + (hi - lo) * rng.uniform(0.2, 0.8, 3), lo + (hi - lo) * rng.uniform(0.2, 0.8, 3)
+                axis = rng.normal(size=3)
+                axis /= np.linalg.norm(axis)
+                for pnt in line(a, b, 0.002):
+                    tip = np.asarray(pnt) - 0.05 * axis
+                    j0, w0 = mesh.corner_attr["joints"].copy(), mesh.corner_attr["weights"].copy()
+                    rec = engine.step(BladeSample(tip, tip + 0.1 * axis, True)).record
+                    if not len(rec.vertex_ids):
+                        continue
+                    want_j, want_w = interpolate_skin_reference(j0[rec.face_root], w0[rec.face_root], rec.face_bary)
+                    got_j, got_w = mesh.corner_attr["joints"][rec.face_ids], mesh.corner_attr["weights"][rec.face_ids]
+                    for v in rec.vertex_ids:
+                        f, c = np.argwhere(rec.face_vert == v)[0]  # its first written corner
+                        np.testing.assert_array_equal(got_j[f, c], want_j[f, c])
+                        np.testing.assert_allclose(got_w[f, c], want_w[f, c], rtol=0, atol=1e-15)
+                engine.end_stroke()
+            alive = mesh.alive_faces()
+            verts = mesh.face_vert[alive].ravel()
+            j = mesh.corner_attr["joints"][alive].reshape(-1, 4)
+            w = mesh.corner_attr["weights"][alive].reshape(-1, 4)
+            by = np.argsort(verts, kind="stable")
+            first = by[np.searchsorted(verts[by], verts)]  # the first corner listed at each corner's vertex
+            assert np.array_equal(j, j[first]) and np.array_equal(w, w[first])
+            inp = verts < len(pos)
+            assert inp.sum() < len(verts)  # it tore
+            assert np.array_equal(j[inp], top[verts[inp]]) and np.array_equal(w[inp], vw[verts[inp]])
+
+
 def shreds_afloat(mesh, results, faces_in, snap) -> int:
     """Faces afloat (no edge shared) beyond the input's, less the fragments a width-0 cut freed: a fragment has a
     corner more than two snaps off the plane of the step that wrote it (the cut went through its old face). A
@@ -713,3 +763,34 @@ def test_corner_attribute_kernel_matches_its_reference(unit):
     np.testing.assert_allclose(out, interpolate_linear_reference(arr, root, bary, unit), atol=1e-15)
     if unit:
         np.testing.assert_allclose(np.linalg.norm(out, axis=-1), 1.0)
+
+
+@pytest.mark.parametrize("width", [0.0, 0.002])
+def test_a_mesh_that_grows_while_torn_tears_as_one_with_room_to_spare(width):
+    """Tissue arrays with almost no spare capacity grow during the strokes (and the engine's own per-face and
+    per-vertex arrays with them): every record and the torn mesh are the same as with room to spare."""
+    pos, faces = icosphere(3, 0.05)
+    runs = []
+    for spare in (0.01, 2.0):
+        rng = np.random.default_rng(5)
+        mesh = TissueMesh(pos, faces, spare=spare)
+        engine = TearEngine(mesh, width=width)
+        records = []
+        for _ in range(4):
+            a, b = rng.uniform(-0.03, 0.03, 3), rng.uniform(-0.03, 0.03, 3)
+            for pnt in line(a, b, 0.002):
+                tip = np.asarray(pnt) - np.array([0.0, 0.06, 0.0])
+                records.append(engine.step(BladeSample(tip, tip + np.array([0.0, 0.12, 0.0]), True)).record)
+            engine.end_stroke()
+        runs.append((mesh, records))
+    (small, rec_small), (big, rec_big) = runs
+    assert small.face_capacity < big.face_capacity and small.face_capacity > int(len(faces) * 1.01)  # it grew
+    assert len(rec_small) == len(rec_big)
+    for r0, r1 in zip(rec_small, rec_big):
+        for name in ("vertex_ids", "vertex_pos", "face_removed", "face_ids", "face_vert", "face_root", "face_bary"):
+            assert np.array_equal(getattr(r0, name), getattr(r1, name)), name
+    assert sum(len(r.face_ids) for r in rec_small) > 100
+    p0, f0 = live(small)
+    p1, f1 = live(big)
+    assert np.array_equal(p0, p1) and np.array_equal(f0, f1)
+    assert_valid(small, pos, faces)

@@ -5,7 +5,8 @@ file splits vertices for (normals, UVs, skin weights, colours) live per face cor
 shape (face_capacity, 3, k). Faces have an alive mask and a free list; vertices are never freed (a vertex that
 no face references is simply not drawn). The state changes only by :meth:`TissueMesh.apply` of a
 :class:`~lacero_protocol.change.ChangeRecord`, which also interpolates every corner attribute of new faces
-with the record's barycentric coordinates. Every change bumps ``version``.
+with the record's barycentric coordinates; skin influences are kept per vertex (a new vertex's from its first
+written corner, and every written corner takes its vertex's). Every change bumps ``version``.
 """
 
 from __future__ import annotations
@@ -68,6 +69,20 @@ class TissueMesh:
             arr = np.zeros((fcap,) + values.shape[1:], values.dtype)
             arr[:nf] = values
             self.corner_attr[name] = arr
+        # skin influences per vertex (joints, weights), each vertex's from its first corner: a tear's corners at
+        # a vertex take the vertex's own, so they agree (interpolating top-4 influences from different roots, or
+        # extrapolating them, would not), and an input vertex keeps the input's
+        self._skin = None
+        if SKIN_JOINTS in self.corner_attr and SKIN_WEIGHTS in self.corner_attr:
+            j, w = self.corner_attr[SKIN_JOINTS], self.corner_attr[SKIN_WEIGHTS]
+            if j.shape[2] != 4 or w.shape[2] != 4:
+                raise ValueError(f"skin joints and weights must have 4 influences per corner, got {j.shape[2]} and "
+                                 f"{w.shape[2]}")
+            self._skin = (np.zeros((vcap, 4), j.dtype), np.zeros((vcap, 4), w.dtype))
+            flat = self.face_vert[:nf].ravel()
+            slots, rows = np.unique(flat, return_index=True)  # the first corner of each vertex
+            self._skin[0][slots] = j[:nf].reshape(-1, 4)[rows]
+            self._skin[1][slots] = w[:nf].reshape(-1, 4)[rows]
         self.version = 0
 
     # -- capacity ------------------------------------------------------------------------------------------
@@ -86,9 +101,12 @@ class TissueMesh:
 
     def _grow_vertices(self, needed: int) -> None:
         cap = max(needed, 2 * self.vertex_capacity)
+        old = self.vertex_capacity
         grown = np.zeros((cap, 3))
-        grown[: self.vertex_capacity] = self.vertex_pos
+        grown[:old] = self.vertex_pos
         self.vertex_pos = grown
+        if self._skin is not None:
+            self._skin = tuple(np.concatenate([a, np.zeros((cap - old, 4), a.dtype)]) for a in self._skin)
 
     def _grow_faces(self, needed: int) -> None:
         cap = max(needed, 2 * self.face_capacity)
@@ -145,11 +163,30 @@ class TissueMesh:
             if nf > self.face_capacity:
                 self._grow_faces(nf)
         self._nfree = nfree
+        if self._skin is not None and len(record.face_ids):
+            self._skin_per_vertex(record, new_attr)
         for name, values in new_attr.items():
             self.corner_attr[name][record.face_ids] = values
         self.vertex_count = max(self.vertex_count, nv)
         self.face_high = max(self.face_high, nf)
         self.version = record.version
+
+    def _skin_per_vertex(self, record: ChangeRecord, new_attr: dict) -> None:
+        """A new vertex's influences are those interpolated at its first written corner (which lies in its
+        root); every written corner then carries its vertex's influences."""
+        vj, vw = self._skin
+        fv = np.asarray(record.face_vert)
+        if len(record.vertex_ids):
+            is_new = np.zeros(self.vertex_capacity, np.bool_)
+            is_new[record.vertex_ids] = True
+            flat = fv.ravel()
+            rows = np.flatnonzero(is_new[flat])
+            slots, first = np.unique(flat[rows], return_index=True)
+            rows = rows[first]
+            vj[slots] = new_attr[SKIN_JOINTS].reshape(-1, 4)[rows]
+            vw[slots] = new_attr[SKIN_WEIGHTS].reshape(-1, 4)[rows]
+        new_attr[SKIN_JOINTS] = vj[fv]
+        new_attr[SKIN_WEIGHTS] = vw[fv]
 
     # -- views ---------------------------------------------------------------------------------------------
 
