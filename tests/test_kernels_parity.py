@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -317,6 +319,28 @@ def test_steiner_point_is_as_good_as_a_brute_force_search():
         assert q == pytest.approx(reference_fan_quality(poly, np.array([sx, sy])), rel=1e-9)
         assert q > 0.0
         assert q >= 0.93 * ref
+
+
+def test_the_fan_bound_is_never_below_any_fan_nor_far_above_the_best():
+    """_fan_bound lets the Steiner search skip cavities that cannot be kept: it must bound every point's fan
+    quality (grid of points, and the search's own best) and, on a cavity with a sharp corner, be that corner's
+    half angle (where no search is needed)."""
+    from lacero_server.tear import kernels
+    for poly in steiner_polygons():
+        k = len(poly)
+        bound = kernels._fan_bound(poly[:, 0].copy(), poly[:, 1].copy(), k)
+        assert reference_best_steiner(poly) <= bound * (1 + 1e-12)
+        le = np.linalg.norm(np.roll(poly, -1, axis=0) - poly, axis=1)
+        q, _, _ = kernels._place_steiner(poly[:, 0].copy(), poly[:, 1].copy(), le, k,
+                                         *[np.empty(k + 5) for _ in range(4)])
+        assert q <= bound * (1 + 1e-12)
+        # the half angle of the sharpest corner: the angle between the sides, reflex where the polygon turns right
+        ang = []
+        for m in range(k):
+            a, b = poly[m - 1] - poly[m], poly[(m + 1) % k] - poly[m]
+            t = math.acos(np.clip(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)), -1.0, 1.0))
+            ang.append(t if b[0] * a[1] - b[1] * a[0] >= 0 else 2 * math.pi - t)
+        assert bound == pytest.approx(math.sin(min(min(ang) / 2, math.pi / 3)), rel=1e-7)
 
 
 def reference_cap_params(a, u, v, sd):

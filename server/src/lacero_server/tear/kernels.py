@@ -958,6 +958,26 @@ def _fan_quality(px, py, le, k, sx, sy, floor):
 
 
 @njit(cache=True, nogil=True)
+def _fan_bound(px, py, k):
+    """An upper bound of :func:`_fan_quality` from any point of polygon P (2-D, counter-clockwise): the two fan
+    faces at a corner split its angle, so one of them has at most half of it there; the sine of half the
+    sharpest corner (of 60 degrees at most: no triangle's smallest angle is larger)."""
+    sharpest = np.pi
+    for m in range(k):
+        p = m - 1 if m > 0 else k - 1
+        n = m + 1 if m + 1 < k else 0
+        ax = px[p] - px[m]
+        ay = py[p] - py[m]
+        bx = px[n] - px[m]
+        by = py[n] - py[m]
+        angle = np.arctan2(bx * ay - by * ax, bx * ax + by * ay)  # from the next side round to the previous
+        if angle < 0.0:
+            angle += 2.0 * np.pi  # a reflex corner
+        sharpest = min(sharpest, angle)
+    return np.sin(min(0.5 * sharpest, np.pi / 3.0))
+
+
+@njit(cache=True, nogil=True)
 def _place_steiner(px, py, le, k, ax, ay, bx, by):
     """The point S of polygon P's kernel where the fan's smallest angle is largest: start at the middle of the
     kernel (the polygon's bounding box clipped by each side's inner half-plane) and climb by compass search
@@ -1154,6 +1174,13 @@ def _fix_sliver(f, rpos, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_ba
             for m in range(k):
                 m1 = m + 1 if m + 1 < k else 0
                 le[m] = np.sqrt((px[m1] - px[m]) ** 2 + (py[m1] - py[m]) ** 2)
+            # no point can do better than half the polygon's sharpest corner: skip the search when that could
+            # not be kept (most of a sliver's first cavities, whose sharp corner is the sliver's own)
+            need = max(_SIN_OK, _GAIN * cmin)
+            if best_q >= 0.0:
+                need = max(need, best_q + _SEARCH_GAIN * abs(best_q))
+            if _fan_bound(px, py, k) * (1.0 + 1e-9) < need:
+                continue
             q, sx, sy = _place_steiner(px, py, le, k, ax, ay, bx, by)
             if q <= 0.0:
                 continue
