@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from lacero_protocol.change import ChangeRecord, apply_topology
-from lacero_server.mesh.tissue import TissueMesh
+from lacero_server.mesh.tissue import TissueMesh, interpolate_linear_reference
 
 
 def reserve_reference(n, freed, free_list, face_alive, face_high):
@@ -76,6 +78,38 @@ def test_compiled_apply_and_reservation_match_their_twins(seed):
         assert mesh._free[: mesh._nfree].tolist() == twin_free  # the stack, entry for entry
         deepest = max(deepest, mesh._nfree)
     assert mesh.face_capacity > 12 and deepest > 3  # it grew, and slots were freed and taken again
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_written_corners_are_their_roots_combined_even_where_a_root_slot_is_written(seed):
+    """Float64 attributes are interpolated and written in one compiled pass, the others (here float32) through
+    numpy: either way each written corner is its root's corners, as they were before the record, combined with
+    its coordinates (normals renormalised), also where a slot written is another written face's root; every
+    other face keeps its corners."""
+    rng = np.random.default_rng(seed)
+    pos = rng.normal(size=(12, 3))
+    faces = rng.integers(0, 12, size=(10, 3))
+    attrs = {"uv": rng.random((10, 3, 2)), "normal": rng.normal(size=(10, 3, 3)),
+             "colour": rng.random((10, 3, 4)).astype(np.float32)}
+    mesh = TissueMesh(pos, faces, attrs, spare=0.2)
+    reused = 0
+    for _ in range(150):
+        record = random_change(rng, mesh)
+        m = len(record.face_ids)
+        root = rng.choice(mesh.alive_faces(), m).astype(np.int32)
+        bary = rng.random((m, 3, 3))
+        bary /= bary.sum(axis=-1, keepdims=True)
+        record = dataclasses.replace(record, face_root=root, face_bary=bary)
+        reused += len(set(record.face_ids.tolist()) & set(root.tolist()))
+        before = {name: arr.copy() for name, arr in mesh.corner_attr.items()}
+        kept = np.setdiff1d(mesh.alive_faces(), record.face_ids)
+        mesh.apply(record)
+        for name, arr in before.items():
+            want = interpolate_linear_reference(arr, root, bary, name == "normal").astype(arr.dtype)
+            got = mesh.corner_attr[name][record.face_ids]
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-14 if arr.dtype == np.float64 else 1e-6)
+            assert np.array_equal(mesh.corner_attr[name][kept], arr[kept])
+    assert reused > 10 and mesh.face_capacity > 12  # slots that were roots were written; the arrays grew
 
 
 def test_a_freed_slot_is_taken_again_before_a_fresh_one():

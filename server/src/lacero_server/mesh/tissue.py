@@ -140,10 +140,13 @@ class TissueMesh:
 
     def apply(self, record: ChangeRecord) -> None:
         """Apply a change record: the only way the mesh changes."""
-        # Attributes of written faces come from their roots as they were before the change.
+        # Attributes of written faces come from their roots as they were before the change. Float attributes
+        # are interpolated and written in one compiled pass once the arrays have room (below); the others now.
         new_attr = {}
-        if len(record.face_ids) and self.corner_attr:
-            new_attr = interpolate_corner_attributes(self.corner_attr, record.face_root, record.face_bary)
+        in_place = [name for name, arr in self.corner_attr.items() if _in_place(name, arr)]
+        if len(record.face_ids) and len(in_place) < len(self.corner_attr):
+            rest = {name: arr for name, arr in self.corner_attr.items() if name not in in_place}
+            new_attr = interpolate_corner_attributes(rest, record.face_root, record.face_bary)
         if self._nfree + len(record.face_removed) > len(self._free):
             grown = np.empty(2 * (self._nfree + len(record.face_removed)), np.int32)
             grown[: self._nfree] = self._free[: self._nfree]
@@ -163,6 +166,11 @@ class TissueMesh:
             if nf > self.face_capacity:
                 self._grow_faces(nf)
         self._nfree = nfree
+        if in_place and len(record.face_ids):
+            root, bary = np.ascontiguousarray(record.face_root, np.int64), np.ascontiguousarray(record.face_bary)
+            ids = rec[3]
+            for name in in_place:
+                corner_write_kernel(self.corner_attr[name], root, bary, name in UNIT_ATTRIBUTES, ids)
         if self._skin is not None and len(record.face_ids):
             self._skin_per_vertex(record, new_attr)
         for name, values in new_attr.items():
@@ -298,6 +306,24 @@ def interpolate_corner_attributes(corner_attr: dict, face_root: np.ndarray, face
         out[SKIN_JOINTS], out[SKIN_WEIGHTS] = interpolate_skin(
             corner_attr[SKIN_JOINTS][face_root], corner_attr[SKIN_WEIGHTS][face_root], face_bary)
     return out
+
+
+def _in_place(name: str, arr: np.ndarray) -> bool:
+    """Whether corner attribute ``name`` is interpolated and written by :func:`corner_write_kernel`."""
+    return name not in (SKIN_JOINTS, SKIN_WEIGHTS) and arr.dtype == np.float64 and arr.flags.c_contiguous
+
+
+@njit(cache=True, nogil=True)
+def corner_write_kernel(arr, root, bary, unit, face_ids):
+    """:func:`corner_kernel`'s values written to ``arr[face_ids]``, every one read before any is written (a
+    slot written may be another written face's root)."""
+    val = np.empty((root.shape[0], 3, arr.shape[2]))
+    corner_kernel(arr, root, bary, unit, val)
+    for i in range(face_ids.shape[0]):
+        f = face_ids[i]
+        for c in range(3):
+            for k in range(arr.shape[2]):
+                arr[f, c, k] = val[i, c, k]
 
 
 @njit(cache=True, nogil=True)
