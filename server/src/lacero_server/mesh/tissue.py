@@ -179,6 +179,12 @@ class TissueMesh:
         self.face_high = max(self.face_high, nf)
         self.version = record.version
 
+    def skin_influences(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Each vertex slot's skin influences, (joints, weights) of shape (vertex_capacity, 4), or None for a
+        tissue without them: the input's from each vertex's first corner, a tear's new vertex's from its first
+        written corner. Every corner a tear writes carries its vertex's."""
+        return self._skin
+
     def _skin_per_vertex(self, record: ChangeRecord, new_attr: dict) -> None:
         """A new vertex's influences are those interpolated at its first written corner (which lies in its
         root); every written corner then carries its vertex's influences."""

@@ -4,8 +4,9 @@ The tissue's :class:`TissueMesh` always holds the mesh as drawn (posed, plus any
 tear cuts what the user sees. Beside it this keeps, per vertex slot, the rest position in the skinned mesh's
 own frame and the (at most 4) skin influences. A tear's new vertices get their rest position from the
 record's barycentric coordinates over the rest positions of their root face's corners (crossings found on the
-posed mesh, applied to the rest mesh) and their influences from the corner attributes the record
-interpolated (4 strongest, renormalised), so the torn model keeps animating without cracks.
+posed mesh, applied to the rest mesh) and their influences from the tissue, which keeps them per vertex (those
+the record interpolated at a new vertex's first corner: 4 strongest, renormalised), so the torn model keeps
+animating without cracks.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import numpy as np
 
 from lacero_protocol.change import ChangeRecord
 
-from ..mesh.tissue import SKIN_JOINTS, SKIN_WEIGHTS, TissueMesh
+from ..mesh.tissue import TissueMesh
 from .gltf import SkinnedModel
 from .pose import Skeleton, max_distance, skin_kernel
 
@@ -46,7 +47,7 @@ class SkinnedTissue:
         self.rest[:n] = mesh.vertex_pos[:n] @ inv[:3, :3].T + inv[:3, 3]
         self.joints = np.zeros((cap, 4), np.int32)
         self.weights = np.zeros((cap, 4))
-        self._influences_from_corners(np.arange(n))
+        self._influences_from_mesh(np.arange(n))
         self.state = ClipState(playing=False)
         self._posed = np.zeros((cap, 3))
         self._posed[:n] = mesh.vertex_pos[:n]
@@ -69,23 +70,11 @@ class SkinnedTissue:
                 new[: len(old)] = old
                 setattr(self, name, new)
 
-    def _influences_from_corners(self, vertices: np.ndarray) -> None:
-        """Per-vertex influences of ``vertices`` from the corners that reference them (the first one)."""
-        m = self.mesh
-        faces = m.alive_faces()
-        fv = m.face_vert[faces]
-        want = np.zeros(m.vertex_capacity, bool)
-        want[vertices] = True
-        flat = fv.ravel()
-        pick = want[flat]
-        if not pick.any():
-            return
-        slots = flat[pick]
-        _, first = np.unique(slots, return_index=True)
-        rows = np.flatnonzero(pick)[first]
-        face, corner = faces[rows // 3], rows % 3
-        self.joints[slots[first]] = m.corner_attr[SKIN_JOINTS][face, corner].round().astype(np.int32)
-        self.weights[slots[first]] = m.corner_attr[SKIN_WEIGHTS][face, corner]
+    def _influences_from_mesh(self, slots: np.ndarray) -> None:
+        """The influences of vertex ``slots``, as the tissue keeps them per vertex."""
+        joints, weights = self.mesh.skin_influences()
+        self.joints[slots] = np.rint(joints[slots]).astype(np.int32)
+        self.weights[slots] = weights[slots]
 
     def after_tear(self, record: ChangeRecord, root_corners: np.ndarray) -> None:
         """Rest positions and influences of the record's new vertices (call after the mesh applied it)."""
@@ -100,11 +89,8 @@ class SkinnedTissue:
         face, corner = rows // 3, rows % 3
         bary = record.face_bary[face, corner]  # (k, 3) over the root face's corners
         self.rest[slots] = np.einsum("kr,krx->kx", bary, self.rest[root_corners[face]])
-        written = record.face_ids[face]
-        m = self.mesh
-        self.joints[slots] = m.corner_attr[SKIN_JOINTS][written, corner].round().astype(np.int32)
-        self.weights[slots] = m.corner_attr[SKIN_WEIGHTS][written, corner]
-        self._posed[slots] = self._marked[slots] = m.vertex_pos[slots]  # entered in the grid where they are
+        self._influences_from_mesh(slots)
+        self._posed[slots] = self._marked[slots] = self.mesh.vertex_pos[slots]  # entered in the grid where they are
 
     def pose_at(self, t: float) -> np.ndarray:
         """Posed positions (world frame) of every vertex slot at time ``t`` of the current clip."""
