@@ -1171,9 +1171,6 @@ def _fix_sliver(f, rpos, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_ba
                 p = lv_pos[poly[m]]
                 px[m] = (p[0] - o[0]) * e1[0] + (p[1] - o[1]) * e1[1] + (p[2] - o[2]) * e1[2]
                 py[m] = (p[0] - o[0]) * e2[0] + (p[1] - o[1]) * e2[1] + (p[2] - o[2]) * e2[2]
-            for m in range(k):
-                m1 = m + 1 if m + 1 < k else 0
-                le[m] = np.sqrt((px[m1] - px[m]) ** 2 + (py[m1] - py[m]) ** 2)
             # no point can do better than half the polygon's sharpest corner: skip the search when that could
             # not be kept (most of a sliver's first cavities, whose sharp corner is the sliver's own)
             need = max(_SIN_OK, _GAIN * cmin)
@@ -1181,6 +1178,9 @@ def _fix_sliver(f, rpos, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_ba
                 need = max(need, best_q + _SEARCH_GAIN * abs(best_q))
             if _fan_bound(px, py, k) * (1.0 + 1e-9) < need:
                 continue
+            for m in range(k):
+                m1 = m + 1 if m + 1 < k else 0
+                le[m] = np.sqrt((px[m1] - px[m]) ** 2 + (py[m1] - py[m]) ** 2)
             q, sx, sy = _place_steiner(px, py, le, k, ax, ay, bx, by)
             if q <= 0.0:
                 continue
