@@ -9,10 +9,11 @@ import pytest
 
 from lacero_server.mesh.default_tissue import slab
 from lacero_server.mesh.tissue import TissueMesh
+from lacero_server.tear import kernels
 from lacero_server.tear.blade import step_pieces
 from lacero_server.tear.engine import BladeSample, TearEngine
 from lacero_server.tear.grid import FaceGrid
-from meshcheck import edge_counts, icosphere, live, sheet
+from meshcheck import creased, edge_counts, icosphere, line, live, sheet
 
 
 def test_grid_query_matches_brute_force_box_overlap():
@@ -54,6 +55,109 @@ def test_grid_finds_faces_entered_beyond_its_first_extent():
     mesh.face_alive[:] = False
     empty = FaceGrid(mesh.vertex_pos, mesh.face_vert, mesh.face_alive, cell=0.01)
     assert empty.query(mesh.vertex_pos, mesh.face_vert, mesh.face_alive, np.full(3, -1.0), np.full(3, 1.0), out) == 0
+
+
+class ChainedEngine(TearEngine):
+    """An engine that checks each step's fused plan (plan_tear) against the three kernels it chains, called one
+    by one as the engine called them before: step_pieces, FaceGrid.query, plan_step."""
+
+    planned = 0
+
+    def _plan(self, prev, sample, stroke):
+        m, tol = self.mesh, self.tol
+        margin = 2.0 * tol.snap_cap + 1e-9 * tol.extent
+        pieces = step_pieces(prev.tip, prev.end, sample.tip, sample.end, self.width, stroke.box_end, tol.motion,
+                             margin)
+        if pieces is not None:
+            cand = np.empty(m.face_capacity, np.int32)
+            cand = cand[: self.grid.query(m.vertex_pos, m.face_vert, m.face_alive, pieces.lo, pieces.hi, cand,
+                                          self.grid_slack)]
+            need = 64
+            while need < 8 * len(cand) + 64:
+                need *= 2
+            counts = np.zeros(kernels.N_COUNTS, np.int64)
+            while len(cand):
+                out = (np.empty((need, 3)), np.empty((4 * need, 3), np.int64), np.empty(4 * need, np.int64),
+                       np.empty((4 * need, 3, 3)), np.empty(4 * need, np.int64), np.empty(2 * need, np.int64),
+                       np.empty((2 * need, 3)))
+                kernels.plan_step(m.vertex_pos, m.face_vert, cand, pieces.planes, pieces.cons, pieces.ncons,
+                                  pieces.boxes, pieces.box_cons, pieces.nbox_cons, len(pieces.boxes), pieces.lo,
+                                  pieces.hi, tol.snap_base, tol.snap_rel, tol.snap_cap, tol.plane,
+                                  np.full(m.vertex_capacity, -1, np.int32), self._origin, self._first_new,
+                                  self._bary_out, *out, counts)
+                if counts[kernels.STATUS] == kernels.OK:
+                    break
+                need *= 2
+        planned = super()._plan(prev, sample, stroke)
+        assert planned == (pieces is not None)
+        if not planned:
+            return planned
+        b = self._pieces
+        for name in ("planes", "cons", "ncons", "boxes", "box_cons", "nbox_cons"):
+            ref = getattr(pieces, name)
+            assert np.array_equal(getattr(b, name)[: len(ref)], ref), name
+        for name in ("lo", "hi", "normal", "motion"):
+            assert np.array_equal(getattr(b, name), getattr(pieces, name)), name
+        if self.width > 0:
+            for name in ("plane", "tip_con", "end_con", "cap_con", "corners"):
+                assert np.array_equal(getattr(stroke.spare, name), getattr(pieces.box_end, name)), name
+        if not len(cand):
+            assert not self._counts.any()
+            return planned
+        assert self._counts.tolist() == counts.tolist()
+        nnew, nout, nrem, nlip = counts[:4]
+        mine = (self._out_vpos[:nnew], self._out_fvert[:nout], self._out_froot[:nout], self._out_fbary[:nout],
+                self._out_removed[:nrem], self._out_lip_v[:nlip], self._out_lip_dir[:nlip])
+        ref = (out[0][:nnew], out[1][:nout], out[2][:nout], out[3][:nout], out[4][:nrem], out[5][:nlip],
+               out[6][:nlip])
+        for a, r in zip(mine, ref):
+            assert np.array_equal(a, r)
+        self.planned += 1
+        return planned
+
+
+def strokes_over(engine, pos, rng, strokes=4):
+    """Straight strokes in 2 mm steps between random points of the mesh's box, random blade directions; each
+    ends with a sample that repeats the last (a blade that did not move)."""
+    lo, hi = pos.min(0), pos.max(0)
+    length = float((hi - lo).max())
+    records = []
+    for _ in range(strokes):
+        a, b = lo + (hi - lo) * rng.uniform(0.2, 0.8, 3), lo + (hi - lo) * rng.uniform(0.2, 0.8, 3)
+        axis = rng.normal(size=3)
+        axis *= length / np.linalg.norm(axis)
+        pts = line(a, b, 0.002)
+        for pnt in pts + pts[-1:]:
+            tip = np.asarray(pnt) - 0.5 * axis
+            records.append(engine.step(BladeSample(tip, tip + axis, True)).record)
+        engine.end_stroke()
+    return records
+
+
+@pytest.mark.parametrize("width", [0.0, 0.003])
+def test_the_fused_plan_is_the_three_kernels_it_chains(width):
+    planned = 0
+    for seed, (pos, faces) in enumerate((icosphere(3, 0.05), creased(), slab())):
+        engine = ChainedEngine(TissueMesh(pos, faces), width=width)
+        strokes_over(engine, pos, np.random.default_rng(seed))
+        planned += engine.planned
+    assert planned > 100
+
+
+def test_a_plan_that_outgrows_its_buffers_is_planned_again_with_room():
+    """Candidate and output buffers far too small: each step grows them and plans again, to the same records."""
+    for width in (0.0, 0.003):
+        pos, faces = creased()
+        roomy, tight = TearEngine(TissueMesh(pos, faces), width=width), TearEngine(TissueMesh(pos, faces), width=width)
+        tight._cand = np.empty(1, np.int32)
+        tight._alloc_out(1)
+        a, b = strokes_over(roomy, pos, np.random.default_rng(5)), strokes_over(tight, pos, np.random.default_rng(5))
+        assert len(tight._cand) > 1 and tight._out_cap > 1
+        assert sum(len(r.face_ids) for r in a) > 100
+        for ra, rb in zip(a, b, strict=True):
+            for name in ("version", "vertex_ids", "vertex_pos", "face_removed", "face_ids", "face_vert", "face_root",
+                         "face_bary"):
+                assert np.array_equal(getattr(ra, name), getattr(rb, name)), name
 
 
 def reference_chords(pos, faces, plane, cons):

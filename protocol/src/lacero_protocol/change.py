@@ -24,6 +24,9 @@ from dataclasses import dataclass
 import numpy as np
 
 
+_EMPTY = (np.zeros(0, np.int32), np.zeros((0, 3)), np.zeros((0, 3), np.int32), np.zeros((0, 3, 3)))
+
+
 @dataclass(frozen=True)
 class ChangeRecord:
     version: int
@@ -37,16 +40,10 @@ class ChangeRecord:
 
     @classmethod
     def empty(cls, version: int) -> "ChangeRecord":
-        return cls(
-            version=version,
-            vertex_ids=np.zeros(0, np.int32),
-            vertex_pos=np.zeros((0, 3)),
-            face_removed=np.zeros(0, np.int32),
-            face_ids=np.zeros(0, np.int32),
-            face_vert=np.zeros((0, 3), np.int32),
-            face_root=np.zeros(0, np.int32),
-            face_bary=np.zeros((0, 3, 3)),
-        )
+        """A record that changes nothing. Its arrays have no rows and are shared by every empty record (a
+        session that is not tearing makes one per pose sample)."""
+        i, v, fv, b = _EMPTY
+        return cls(version, i, v, i, i, fv, i, b)
 
     @property
     def is_empty(self) -> bool:

@@ -315,7 +315,8 @@ class StepPieces:
     motion: np.ndarray  # (3,) mean motion of the blade over the step
 
 
-_NO_PREV = BoxEnd(np.zeros(4), np.zeros(4), np.zeros(4), np.zeros(4), np.zeros((2, 3)))
+#: the previous box of a stroke that has none yet (read only when has_prev is False: never)
+NO_PREV = BoxEnd(np.zeros(4), np.zeros(4), np.zeros(4), np.zeros(4), np.zeros((2, 3)))
 
 
 class PieceBuffers:
@@ -354,8 +355,8 @@ def step_pieces(tip0, end0, tip1, end1, width: float, prev: BoxEnd | None, motio
     The returned arrays are views into ``buffers`` (fresh ones if not given): valid until the next call. For a
     width > 0, the box's end goes to ``box_end`` (fresh if not given), which must not be ``prev``."""
     b = buffers or PieceBuffers()
-    nxt = (box_end or new_box_end()) if width > 0 else _NO_PREV
-    p = prev or _NO_PREV
+    nxt = (box_end or new_box_end()) if width > 0 else NO_PREV
+    p = prev or NO_PREV
     npieces, nboxes = pieces_kernel(
         tip0, end0, tip1, end1, float(width), prev is not None, p.plane, p.tip_con, p.end_con, p.cap_con,
         p.corners, motion_tol, margin, b.planes, b.cons, b.ncons, b.boxes, b.box_cons, b.nbox_cons, b.lo, b.hi,

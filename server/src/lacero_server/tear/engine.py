@@ -1,9 +1,10 @@
 """The tear engine: blade samples in, change records out.
 
-Each step finds the candidate faces near the swept region in a :class:`FaceGrid`, plans the change with the
-:func:`plan_step` kernel into preallocated buffers, reserves slots for the new vertices and faces, and applies
-the resulting :class:`ChangeRecord` to the :class:`TissueMesh` (the only way the mesh changes). The grid is
-then told about the new faces. A step costs in proportion to the torn region, not to the mesh.
+Each step plans the change in one compiled call (:func:`plan_tear`: the blade's cut pieces, the candidate
+faces near them from a :class:`FaceGrid`, and the :func:`plan_step` kernel) into preallocated buffers, reserves
+slots for the new vertices and faces, and applies the resulting :class:`ChangeRecord` to the
+:class:`TissueMesh` (the only way the mesh changes). The grid is then told about the new faces. A step costs in
+proportion to the torn region, not to the mesh.
 """
 
 from __future__ import annotations
@@ -22,8 +23,9 @@ from lacero_protocol.change import ChangeRecord
 from ..mesh.tissue import SKIN_JOINTS, SKIN_WEIGHTS, UNIT_ATTRIBUTES, TissueMesh
 from ..tolerances import Tolerances
 from . import kernels
-from .blade import BoxEnd, PieceBuffers, StepPieces, new_box_end, step_pieces
+from .blade import NO_PREV, BoxEnd, PieceBuffers, new_box_end
 from .grid import FaceGrid
+from .plan import CAND_FULL, N_INFO, NO_SWEEP, OUT_MIN, PLAN_NEED, PLAN_STATUS, PLANNED, plan_tear
 
 log = logging.getLogger(__name__)
 
@@ -46,8 +48,9 @@ class _Stroke:
     length: float = 0.0
 
 
+# the arrays of a step that changed nothing (no rows: shared by every such step)
 _NO_LIPS = (np.zeros(0, np.int32), np.zeros((0, 3)))
-_OUT_MIN = 64  # the smallest output buffers plan_step is given (a power of two)
+_NO_CORNERS = np.zeros((0, 3), np.int32)
 
 
 @dataclass
@@ -62,8 +65,8 @@ class StepResult:
 
     record: ChangeRecord
     defects: int
-    root_corners: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int32))
-    removed_corners: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int32))
+    root_corners: np.ndarray = field(default_factory=lambda: _NO_CORNERS)
+    removed_corners: np.ndarray = field(default_factory=lambda: _NO_CORNERS)
     lip_slots: np.ndarray = field(default_factory=lambda: _NO_LIPS[0])
     lip_dirs: np.ndarray = field(default_factory=lambda: _NO_LIPS[1])
     stroke: int = -1
@@ -117,7 +120,8 @@ class TearEngine:
         self._vmap = np.full(mesh.vertex_capacity, -1, np.int32)
         self._cand = np.empty(1024, np.int32)
         self._out_cap = 0
-        self._alloc_out(_OUT_MIN * 16)
+        self._alloc_out(OUT_MIN * 16)
+        self._info = np.zeros(N_INFO, np.int64)
         # one stroke per blade (key), so several tools can tear the same mesh at once
         self._strokes: dict[object, _Stroke] = {}
         self._stroke_count = 0
@@ -147,7 +151,6 @@ class TearEngine:
         self._out_lip_v = np.empty(2 * cap, np.int64)
         self._out_lip_dir = np.empty((2 * cap, 3))
         self._counts = np.zeros(kernels.N_COUNTS, np.int64)
-        self._views: dict[int, tuple] = {}
 
     # -- public ----------------------------------------------------------------------------------------------
 
@@ -171,55 +174,60 @@ class TearEngine:
             self._stroke_count += 1
             return StepResult(ChangeRecord.empty(self.mesh.version), 0)
         prev = stroke.prev
-        margin = 2.0 * self.tol.snap_cap + 1e-9 * self.tol.extent
         if self.width > 0 and stroke.spare is None:
             stroke.spare = new_box_end()
-        pieces = step_pieces(prev.tip, prev.end, sample.tip, sample.end, self.width, stroke.box_end,
-                             self.tol.motion, margin, self._pieces, stroke.spare)
-        if pieces is None:  # a blade that did not move: keep tearing from where it was
+        planned = self._plan(prev, sample, stroke)
+        if not planned:  # a blade that did not move: keep tearing from where it was
             return StepResult(ChangeRecord.empty(self.mesh.version), 0)
         stroke.prev = sample
-        stroke.box_end, stroke.spare = pieces.box_end, stroke.box_end
+        if self.width > 0:
+            stroke.box_end, stroke.spare = stroke.spare, stroke.box_end
         u0 = stroke.length
-        mx, my, mz = pieces.motion.tolist()
+        mx, my, mz = self._pieces.motion.tolist()
         stroke.length += math.sqrt(mx * mx + my * my + mz * mz)
-        return self._tear(pieces, prev, sample, u0, stroke.index)
+        return self._tear(prev, sample, u0, stroke.index)
 
     # -- internals -------------------------------------------------------------------------------------------
 
-    def _query(self, pieces: StepPieces) -> np.ndarray:
-        m = self.mesh
-        while True:
-            n = self.grid.query(m.vertex_pos, m.face_vert, m.face_alive, pieces.lo, pieces.hi, self._cand,
-                                self.grid_slack)
-            if n >= 0:
-                return self._cand[:n]
-            self._cand = np.empty(2 * len(self._cand), np.int32)
-
-    def _tear(self, pieces: StepPieces, prev: BladeSample, sample: BladeSample, u0: float,
-              stroke: int) -> StepResult:
-        m = self.mesh
-        cand = self._query(pieces)
-        if len(cand) == 0:
-            return StepResult(ChangeRecord.empty(m.version), 0)
+    def _plan(self, prev: BladeSample, sample: BladeSample, stroke: _Stroke) -> bool:
+        """Plan the step from ``prev`` to ``sample`` (see :func:`plan_tear`), growing buffers until they are big
+        enough; False when the blade swept nothing. The plan is in ``self._counts`` (all zero when no face was
+        near) and the output buffers; the cut pieces in ``self._pieces``."""
+        m, g, b, tol = self.mesh, self.grid, self._pieces, self.tol
         if len(self._vmap) < m.vertex_capacity:
             self._vmap = np.full(m.vertex_capacity, -1, np.int32)
-        # Buffers are sized for this step (the kernel sizes its local mesh like them) and doubled on overflow;
-        # the sizes are powers of two, so their views are made once each.
-        need = _OUT_MIN
-        while need < 8 * len(cand) + 64:
-            need *= 2
-        tol = self.tol
+        p = stroke.box_end or NO_PREV
+        nxt = stroke.spare if self.width > 0 else NO_PREV
+        margin = 2.0 * tol.snap_cap + 1e-9 * tol.extent
+        need_min = 0
+        info = self._info
         while True:
-            out = self._out_views(need)
-            kernels.plan_step(m.vertex_pos, m.face_vert, cand, pieces.planes, pieces.cons, pieces.ncons,
-                              pieces.boxes, pieces.box_cons, pieces.nbox_cons, len(pieces.boxes), pieces.lo,
-                              pieces.hi, tol.snap_base, tol.snap_rel, tol.snap_cap, tol.plane, self._vmap,
-                              self._origin, self._first_new, self._bary_out, *out, self._counts)
-            c = self._counts.tolist()
-            if c[kernels.STATUS] == kernels.OK:
-                break
-            need *= 2
+            plan_tear(prev.tip, prev.end, sample.tip, sample.end, self.width, stroke.box_end is not None, p.plane,
+                      p.tip_con, p.end_con, p.cap_con, p.corners, tol.motion, margin, b.planes, b.cons, b.ncons,
+                      b.boxes, b.box_cons, b.nbox_cons, b.lo, b.hi, b.normal, b.motion, nxt.plane, nxt.tip_con,
+                      nxt.end_con, nxt.cap_con, nxt.corners, g.origin, g.inv_cell, g.head, g.entry_face,
+                      g.entry_next, g.stamp, g.next_stamp(), self.grid_slack, g.cells, self._cand, m.vertex_pos,
+                      m.face_vert, m.face_alive, tol.snap_base, tol.snap_rel, tol.snap_cap, tol.plane, self._vmap,
+                      self._origin, self._first_new, self._bary_out, need_min, self._out_vpos, self._out_fvert,
+                      self._out_froot, self._out_fbary, self._out_removed, self._out_lip_v, self._out_lip_dir,
+                      self._counts, info)
+            status = info[PLAN_STATUS]
+            if status == PLANNED:
+                if self._counts[kernels.STATUS] == kernels.OK:
+                    return True
+                need_min = 2 * int(info[PLAN_NEED])  # the plan's local mesh overflowed: give it more room
+                if need_min > self._out_cap:
+                    self._alloc_out(need_min)
+            elif status == NO_SWEEP:
+                return False
+            elif status == CAND_FULL:
+                self._cand = np.empty(2 * len(self._cand), np.int32)
+            else:  # OUT_FULL
+                self._alloc_out(int(info[PLAN_NEED]))
+
+    def _tear(self, prev: BladeSample, sample: BladeSample, u0: float, stroke: int) -> StepResult:
+        m = self.mesh
+        c = self._counts.tolist()
         nnew, nout, nrem, nlip, defects = (c[kernels.N_NEW_VERTICES], c[kernels.N_FACES_OUT], c[kernels.N_REMOVED],
                                            c[kernels.N_LIPS], c[kernels.N_DEFECTS])
         self.defects += defects
@@ -232,8 +240,8 @@ class TearEngine:
             grown[: len(self._origin)] = self._origin
             self._origin = grown
         vids, vpos, fv, froot, fbary, removed, root_corners, removed_corners, lip_slots = number_kernel(
-            out[0], out[1], out[2], out[3], out[4], out[5], nnew, nout, nrem, nlip, base, m.face_vert,
-            self._origin, fids)
+            self._out_vpos, self._out_fvert, self._out_froot, self._out_fbary, self._out_removed, self._out_lip_v,
+            nnew, nout, nrem, nlip, base, m.face_vert, self._origin, fids)
         record = ChangeRecord(m.version + 1, vids, vpos, removed, fids, fv, froot, fbary)
         m.apply(record)
         self.grid.insert(m.vertex_pos, m.face_vert, m.face_alive, fids)
@@ -242,22 +250,9 @@ class TearEngine:
             lip_dirs = self._out_lip_dir[:nlip].copy()
             if self.record_lips:
                 self._lips.append((lip_slots, lip_dirs, stroke, (0.5 * (prev.tip + prev.end),
-                                                                 pieces.motion.copy(), u0)))
+                                                                 self._pieces.motion.copy(), u0)))
         return StepResult(record, defects, root_corners, removed_corners, lip_slots, lip_dirs, stroke,
-                          (prev.tip, prev.end, sample.end, sample.tip, pieces.normal.copy()))
-
-    def _out_views(self, need: int) -> tuple:
-        """plan_step's output buffers for a step of size ``need`` (grown when too small), as views made once per
-        size: slicing costs about as much as the kernel call's argument checks."""
-        views = self._views.get(need)
-        if views is None:
-            if need > self._out_cap:
-                self._alloc_out(need)
-            views = (self._out_vpos[:need], self._out_fvert[: 4 * need], self._out_froot[: 4 * need],
-                     self._out_fbary[: 4 * need], self._out_removed[: 4 * need], self._out_lip_v[: 2 * need],
-                     self._out_lip_dir[: 2 * need])
-            self._views[need] = views
-        return views
+                          (prev.tip, prev.end, sample.end, sample.tip, self._pieces.normal.copy()))
 
     def rebuild_grid(self) -> None:
         """Re-enter every face at its current position (after the tissue moved) and reset the slack."""

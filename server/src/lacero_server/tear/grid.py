@@ -179,10 +179,14 @@ class FaceGrid:
         else:
             self.nentries = n
 
+    def next_stamp(self) -> int:
+        """A stamp value no query has used yet (for a caller that runs :func:`grid_query` itself)."""
+        self._stamp_value += 1
+        return self._stamp_value
+
     def query(self, vertex_pos, face_vert, face_alive, lo, hi, out, slack: float = 0.0) -> int:
         """Write the alive faces whose bounding box meets [lo, hi] into ``out``; return their count. ``slack``:
         how far vertices may have moved since their faces were entered."""
-        self._stamp_value += 1
         return grid_query(vertex_pos, face_vert, face_alive, lo, hi, self.origin, self.inv_cell, self.head,
-                          self.entry_face, self.entry_next, self.stamp, self._stamp_value, out, float(slack),
+                          self.entry_face, self.entry_next, self.stamp, self.next_stamp(), out, float(slack),
                           self.cells)

@@ -1,0 +1,89 @@
+"""The planning half of a tear step in one compiled call: the blade's cut pieces, the grid query, the plan.
+
+Each part is its own kernel, tested on its own (:func:`~.blade.pieces_kernel`, :func:`~.grid.grid_query`,
+:func:`~.kernels.plan_step`); :func:`plan_tear` only chains them. A kernel call costs a fixed price per argument
+(about 0.2 us on a slow core) and every Python line between the calls costs about as much, so three calls with
+their glue cost about 40 us a step more than one.
+
+It changes nothing but its outputs and scratch, so the caller may call it again, with larger buffers, whenever
+it reports that one was too small.
+"""
+
+from __future__ import annotations
+
+from numba import njit
+
+from .blade import pieces_kernel
+from .grid import grid_query
+from .kernels import N_COUNTS, plan_step
+
+# info[PLAN_STATUS] after plan_tear
+PLANNED = 0  # ``counts`` holds the plan (its own status says whether the output buffers were big enough)
+NO_SWEEP = 1  # the blade swept nothing (it did not move, or slid along itself): nothing else was done
+CAND_FULL = 2  # more candidate faces than ``cand`` holds
+OUT_FULL = 3  # the output buffers hold fewer than ``info[PLAN_NEED]`` rows
+PLAN_STATUS = 0
+PLAN_CANDIDATES = 1  # candidate faces found
+PLAN_NEED = 2  # the output rows the plan was (or would have been) given
+PLAN_PIECES = 3
+PLAN_BOXES = 4
+N_INFO = 5
+
+#: the fewest output rows a plan is given (a power of two); it gets the smallest power of two that is at
+#: least OUT_PER_CANDIDATE rows per candidate face plus OUT_MIN
+OUT_MIN = 64
+OUT_PER_CANDIDATE = 8
+
+
+@njit(cache=True, nogil=True)
+def plan_need(ncand, need_min):
+    """Output rows for a plan over ``ncand`` candidates: a power of two (the plan sizes its local mesh like its
+    buffers, so oversized ones cost time), at least ``need_min``."""
+    need = OUT_MIN
+    while need < OUT_PER_CANDIDATE * ncand + OUT_MIN or need < need_min:
+        need *= 2
+    return need
+
+
+@njit(cache=True, nogil=True)
+def plan_tear(tip0, end0, tip1, end1, width, has_prev, prev_plane, prev_tip_con, prev_end_con, prev_cap_con,
+              prev_corners, motion_tol, margin, planes, cons, ncons, boxes, box_cons, nbox_cons, lo, hi, normal,
+              motion, next_plane, next_tip_con, next_end_con, next_cap_con, next_corners,
+              grid_origin, inv_cell, head, entry_face, entry_next, stamp, stamp_value, slack, cells, cand,
+              vertex_pos, face_vert, face_alive, snap_base, snap_rel, snap_cap, snap_plane, vmap, face_origin,
+              first_new, bary_out, need_min, out_vpos, out_fvert, out_froot, out_fbary, out_removed, out_lip_v,
+              out_lip_dir, counts, info):
+    """Cut pieces (arguments as :func:`pieces_kernel`), then the alive faces near them (as :func:`grid_query`,
+    into ``cand``), then the plan over those (as :func:`plan_step`, on the first :func:`plan_need` rows of the
+    output buffers). ``info`` (int64 (N_INFO,)) says how far it got; ``counts`` is the plan's."""
+    for k in range(N_INFO):
+        info[k] = 0
+    for k in range(N_COUNTS):
+        counts[k] = 0
+    npieces, nboxes = pieces_kernel(tip0, end0, tip1, end1, width, has_prev, prev_plane, prev_tip_con, prev_end_con,
+                                    prev_cap_con, prev_corners, motion_tol, margin, planes, cons, ncons, boxes,
+                                    box_cons, nbox_cons, lo, hi, normal, motion, next_plane, next_tip_con,
+                                    next_end_con, next_cap_con, next_corners)
+    info[PLAN_PIECES] = npieces
+    info[PLAN_BOXES] = nboxes
+    if npieces == 0:
+        info[PLAN_STATUS] = NO_SWEEP
+        return
+    nc = grid_query(vertex_pos, face_vert, face_alive, lo, hi, grid_origin, inv_cell, head, entry_face, entry_next,
+                    stamp, stamp_value, cand, slack, cells)
+    if nc < 0:
+        info[PLAN_STATUS] = CAND_FULL
+        return
+    info[PLAN_CANDIDATES] = nc
+    if nc == 0:
+        return
+    need = plan_need(nc, need_min)
+    info[PLAN_NEED] = need
+    if need > out_vpos.shape[0]:
+        info[PLAN_STATUS] = OUT_FULL
+        return
+    plan_step(vertex_pos, face_vert, cand[:nc], planes[:npieces], cons[:npieces], ncons[:npieces], boxes[:nboxes],
+              box_cons[:nboxes], nbox_cons[:nboxes], nboxes, lo, hi, snap_base, snap_rel, snap_cap, snap_plane, vmap,
+              face_origin, first_new, bary_out, out_vpos[:need], out_fvert[: 4 * need], out_froot[: 4 * need],
+              out_fbary[: 4 * need], out_removed[: 4 * need], out_lip_v[: 2 * need], out_lip_dir[: 2 * need],
+              counts)
