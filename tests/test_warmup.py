@@ -87,3 +87,33 @@ def test_warm_up_leaves_trimesh_unimported():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+def test_a_cached_kernel_is_compiled_again_when_a_kernel_it_calls_from_another_file_changes(tmp_path):
+    """numba's cache holds a called kernel's code in its caller's cache, but checks only the caller's file:
+    plan.flush_if_stale empties the caller's cache when a file it calls into is newer. Real kernels, real cache
+    files, each run in a fresh process."""
+    import os
+    import subprocess
+    import sys
+
+    (tmp_path / "callee.py").write_text("from numba import njit\n\n\n@njit(cache=True)\ndef f():\n    return 1\n")
+    (tmp_path / "caller.py").write_text("from numba import njit\n\nfrom callee import f\n\n\n@njit(cache=True)\n"
+                                        "def g():\n    return f()\n")
+
+    def run(flush: bool) -> str:
+        code = ("import sys, callee, caller; from lacero_server.tear.plan import flush_if_stale; "
+                f"flushed = flush_if_stale(caller.g, [callee.__file__]) if {flush} else None; "
+                "print(caller.g(), flushed)")
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path)] + sys.path))
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env,
+                             cwd=tmp_path)
+        assert out.returncode == 0, out.stderr
+        return out.stdout.strip()
+
+    assert run(True) == "1 False"  # nothing cached yet: nothing to flush
+    assert run(True) == "1 False"  # cached, and the callee is older than the cache
+    (tmp_path / "callee.py").write_text("from numba import njit\n\n\n@njit(cache=True)\ndef f():\n    return 2\n")
+    assert run(False) == "1 None"  # numba alone runs the callee's old code, from the caller's cache
+    assert run(True) == "2 True"
+    assert run(True) == "2 False"

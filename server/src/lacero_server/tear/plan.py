@@ -7,12 +7,19 @@ their glue cost about 40 us a step more than one.
 
 It changes nothing but its outputs and scratch, so the caller may call it again, with larger buffers, whenever
 it reports that one was too small.
+
+numba's cache holds the code of what a kernel calls with the kernel, but checks only the kernel's own file for
+changes; this file therefore drops its cache when one of the files it calls into is newer (see
+:func:`flush_if_stale`), or an edit to them would go unseen.
 """
 
 from __future__ import annotations
 
+import os
+
 from numba import njit
 
+from . import blade, grid, kernels
 from .blade import pieces_kernel
 from .grid import grid_query
 from .kernels import N_COUNTS, plan_step
@@ -87,3 +94,20 @@ def plan_tear(tip0, end0, tip1, end1, width, has_prev, prev_plane, prev_tip_con,
               face_origin, first_new, bary_out, out_vpos[:need], out_fvert[: 4 * need], out_froot[: 4 * need],
               out_fbary[: 4 * need], out_removed[: 4 * need], out_lip_v[: 2 * need], out_lip_dir[: 2 * need],
               counts)
+
+
+def flush_if_stale(dispatcher, sources) -> bool:
+    """Empty ``dispatcher``'s on-disk cache when one of the files ``sources`` is newer than it; return whether
+    it did. numba compares a cached kernel against its own file only, though the cache holds the code of every
+    kernel it calls."""
+    cache = getattr(dispatcher, "_cache", None)
+    index = getattr(getattr(cache, "_cache_file", None), "_index_path", None)
+    if index is None or not os.path.exists(index):
+        return False
+    if max(os.stat(path).st_mtime for path in sources) <= os.stat(index).st_mtime:
+        return False
+    cache.flush()
+    return True
+
+
+flush_if_stale(plan_tear, [blade.__file__, grid.__file__, kernels.__file__])
