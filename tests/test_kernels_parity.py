@@ -550,6 +550,61 @@ def test_a_cap_beside_a_thin_root_is_split_on_its_long_edge():
     assert_patch_is_sound(lv_pos, lf_v, lf_bary, lf_root, fa, roots, area_in)
 
 
+def reference_cap_kept(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, u, v,
+                       sin_fix, ts):
+    """Whether a split of edge uv at any of ``ts`` (with its flips, as _fix_caps_under tries it) lowers the thin
+    score, each tried on a copy of the local mesh."""
+    from lacero_server.tear import kernels
+    for t in ts:
+        pos, fv, alive, bary, changed, n, tag = (x.copy() for x in (lv_pos, lf_v, lf_alive, lf_bary, lf_changed,
+                                                                     cnt, lf_tag))
+        n1 = int(n[1])
+        ws = np.empty((2 * n1, 9), np.int64)
+        fs, inc, pre, sv = ws[:, 0], ws[:, 1], ws[:, 2:4], ws[:, 4:9]
+        sv_bary = np.empty((2 * n1, 3, 3))
+        nfs, before = 0, 0
+        for h in range(n1):
+            if alive[h] and kernels._face_edge_slot(fv, h, u, v) >= 0:
+                fs[nfs] = h
+                before += kernels._thin_score(*(tuple(pos[c]) for c in fv[h]), sin_fix)
+                nfs = kernels._save_face(fv, bary, changed, h, sv, sv_bary, nfs)
+        pre[:] = -2
+        dk, _, _, _ = kernels._try_cap(pos, lv_glob.copy(), fv, alive, lf_root.copy(), tag, bary, changed, n, cut,
+                                       len(cut), u, v, float(t), sin_fix, fs, nfs, before, pre, inc, sv, sv_bary)
+        if dk < 0:
+            return True
+    return False
+
+
+def test_a_cap_no_split_of_its_edge_can_mend_is_known_before_any_try():
+    """_cap_futile against trying the split everywhere: the bunny's cap beside a thin root (above), with its
+    corners moved at random and the faces across its edges changed or not and cut or not. Where it says no split
+    of the long edge helps, none of 49 points along it does; both answers occur."""
+    from lacero_server.tear import kernels
+    rng = np.random.default_rng(3)
+    cap = 1e-3
+    seen = {True: 0, False: 0}
+    for _ in range(60):
+        xy = {469: (0.0, 0.0), 1599: (38.75, 0.0), 3844: tuple(rng.uniform([3, 0.2], [12, 3])),
+              3848: tuple(rng.uniform([1, 0.05], [6, 1.5])), 9: (20.0, -rng.uniform(0.3, 30.0))}
+        tris = [((3848, 469, 1599), 0), ((3844, 3848, 1599), 0), ((469, 9, 1599), 1)]
+        loc, roots, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt = planar_local_mesh(
+            xy, [(469, 1599, 3844), (469, 9, 1599)], tris, cap, changed=(0, 1))
+        lf_changed[1] = rng.random() < 0.5
+        lf_changed[2] = rng.random() < 0.5
+        edges = [(3848, 469), (3844, 3848)] + ([(3848, 1599)] if rng.random() < 0.3 else [])
+        cut = np.array([[loc[a], loc[b], 0] for a, b in edges], np.int64)
+        u, v = loc[469], loc[1599]
+        for sin_fix in (kernels._SIN_1DEG, kernels._SIN_FIX):
+            futile = kernels._cap_futile(lv_pos, lf_v, lf_alive, lf_root, lf_changed, cnt[1], cut, len(cut), u, v,
+                                         sin_fix)
+            seen[bool(futile)] += 1
+            if futile:
+                assert not reference_cap_kept(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed,
+                                              cnt, cut, u, v, sin_fix, np.linspace(0.02, 0.98, 49))
+    assert seen[True] >= 10 and seen[False] >= 10, seen
+
+
 def test_a_cap_at_a_cut_tip_beside_an_edge_is_split_nearer_the_plane_than_twice_its_snap():
     """After random strokes on the creased box (seed 100, step 35), in the plane: a cut from A runs at about a
     degree beside the root's long edge AB and ends inside the root at T, just beyond a snap cap from AB. The cap

@@ -1606,6 +1606,82 @@ def _widest_corner(lv_pos, lf_v, f):
 
 
 @njit(cache=True, nogil=True)
+def _end_angle_weight(lv_pos, o, p, q, sin_fix):
+    """_thin_weight of the angle at o between o -> p and o -> q when it is acute (a face with that angle has no
+    larger smallest angle, so no smaller weight); 0 when it is not."""
+    ux = lv_pos[p, 0] - lv_pos[o, 0]
+    uy = lv_pos[p, 1] - lv_pos[o, 1]
+    uz = lv_pos[p, 2] - lv_pos[o, 2]
+    vx = lv_pos[q, 0] - lv_pos[o, 0]
+    vy = lv_pos[q, 1] - lv_pos[o, 1]
+    vz = lv_pos[q, 2] - lv_pos[o, 2]
+    lu = np.sqrt(ux * ux + uy * uy + uz * uz)
+    lv = np.sqrt(vx * vx + vy * vy + vz * vz)
+    if lu <= 0.0 or lv <= 0.0 or ux * vx + uy * vy + uz * vz <= 0.0:
+        return 0
+    cx = uy * vz - uz * vy
+    cy = uz * vx - ux * vz
+    cz = ux * vy - uy * vx
+    return _thin_weight(np.sqrt(cx * cx + cy * cy + cz * cz) / (lu * lv), sin_fix)
+
+
+@njit(cache=True, nogil=True)
+def _cap_futile(lv_pos, lf_v, lf_alive, lf_root, lf_changed, nlf, cut, ncut, u, v, sin_fix):
+    """Whether no split of edge uv, whatever flips follow it, can lower the _thin_score total, so that
+    _fix_caps_under would keep no point on it wherever it tried one.
+
+    Each face h on uv, with third corner c, leaves faces (c, u, x) and (c, x, v) at the new point x, which keep
+    h's angles at u and at v for as long as their edges c-u and c-v do not flip, and no flip makes a face of
+    a smaller weight than the angle's. An edge that is cut, on the boundary, or has across it a face no flip
+    may take (an unchanged one, or one of a root no face on uv has) never flips, and a flip does not change
+    which faces an edge not at x has: that angle's weight stays in the total after the try. The total before
+    grows only by the faces the flips replace, changed faces of the roots of the faces on uv that are not at
+    x: when even all of them cannot outweigh the angles that stay, no try lowers the total."""
+    hs = np.empty(2, np.int64)
+    nfs = 0
+    before = 0
+    for h in range(nlf):
+        if lf_alive[h] and _face_edge_slot(lf_v, h, u, v) >= 0:
+            if nfs == 2:
+                return False
+            hs[nfs] = h
+            nfs += 1
+            before += _thin_score(_pt(lv_pos, lf_v[h, 0]), _pt(lv_pos, lf_v[h, 1]), _pt(lv_pos, lf_v[h, 2]),
+                                  sin_fix)
+    r0 = lf_root[hs[0]]
+    r1 = lf_root[hs[nfs - 1]]
+    stays = 0
+    for j in range(nfs):
+        h = hs[j]
+        c = lf_v[h, 0] + lf_v[h, 1] + lf_v[h, 2] - u - v
+        for e in range(2):
+            end = u if e == 0 else v
+            w = _end_angle_weight(lv_pos, end, c, v if e == 0 else u, sin_fix)
+            if w == 0:
+                continue
+            fixed = _is_cut(cut, ncut, c, end)
+            if not fixed:
+                fixed = True  # on the boundary, unless a face across is found
+                for g in range(nlf):
+                    if g != h and lf_alive[g] and _face_edge_slot(lf_v, g, c, end) >= 0:
+                        fixed = not lf_changed[g] or (lf_root[g] != r0 and lf_root[g] != r1)
+                        break
+            if fixed:
+                stays += w
+    if stays == 0 or stays < before:
+        return False
+    # the faces flips could replace
+    for g in range(nlf):
+        if lf_alive[g] and lf_changed[g] and (lf_root[g] == r0 or lf_root[g] == r1) and g != hs[0] \
+                and g != hs[nfs - 1]:
+            before += _thin_score(_pt(lv_pos, lf_v[g, 0]), _pt(lv_pos, lf_v[g, 1]), _pt(lv_pos, lf_v[g, 2]),
+                                  sin_fix)
+            if before > stays:
+                return False
+    return stays >= before
+
+
+@njit(cache=True, nogil=True)
 def _fix_caps_under(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut,
                     snap_base, snap_rel, snap_cap, sin_fix, planes, plane_gap, plane_snap, ts, lim_lo, lim,
                     tries):
@@ -1656,6 +1732,8 @@ def _fix_caps_under(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, l
             if plane_snap < plane_gap:
                 nt = _cap_far_params(lv_pos[u], lv_pos[v], planes, plane_snap, sd, ts, nt)
         tries += 1
+        if _cap_futile(lv_pos, lf_v, lf_alive, lf_root, lf_changed, n1, cut, ncut, u, v, sin_fix):
+            continue  # (counted as a try all the same: the faces tried are those they were without the test)
         n0 = cnt[0]
         # scratch for _try_cap, in one allocation: the faces on uv, those at the new vertex, what it found
         # before any flip, and the faces it saves (few: a try changes only faces at the new vertex, and the undo
