@@ -2221,9 +2221,16 @@ def _fix_needles(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_c
         sv_cut = cut[:ncut].copy()
         sd = _snap_dist(min(_dist(lv_pos[a], lv_pos[ya]), _dist(lv_pos[b], lv_pos[yb])), snap_base, snap_rel,
                         snap_cap)
+        # the last ratio with rungs (their distances depend on the sides alone): a best try made last is kept as
+        # it is, not undone and made again
+        last = -1
+        for r in range(_RUNG_RATIOS.shape[0]):
+            if _rung_distances(lv_pos[a], lv_pos[ya], lv_pos[b], lv_pos[yb], sd, _RUNG_RATIOS[r], xa, xb) > 0:
+                last = r
         best_d = 0
         best_q = -1.0
         best_r = -1
+        kept = False
         for r in range(_RUNG_RATIOS.shape[0]):
             nx = _rung_distances(lv_pos[a], lv_pos[ya], lv_pos[b], lv_pos[yb], sd, _RUNG_RATIOS[r], xa, xb)
             if nx == 0:
@@ -2236,12 +2243,15 @@ def _fix_needles(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_c
                 best_d = dk
                 best_q = qk
                 best_r = r
+            if best_r == r and (r == last or (clean and dk < 0)):
+                kept = True  # the best try, and no other comes after it
+                break
             _undo(lf_v, lf_alive, lf_bary, lf_changed, cnt, sv, sv_bary, nrf0, n0, n1)
             cut[:ncut] = sv_cut
             ncut_box[0] = ncut
             if clean and dk < 0:
                 break  # no thin face at the new vertices: nothing later can do better
-        if best_r >= 0:
+        if best_r >= 0 and not kept:
             nx = _rung_distances(lv_pos[a], lv_pos[ya], lv_pos[b], lv_pos[yb], sd, _RUNG_RATIOS[best_r], xa, xb)
             r = _try_rungs(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut,
                            ncut_box, a, ya, b, yb, xa, xb, nx, rf, nrf0, before)[1]
