@@ -534,7 +534,7 @@ def main(argv=None) -> int:
     ap.add_argument("--single-reps", type=int, default=100, help="repetitions of the 15 cm step (default 100)")
     ap.add_argument("--slice-runs", type=int, default=30, help="runs of trimesh slice_mesh_plane (default 30)")
     ap.add_argument("--no-compile", action="store_true",
-                    help="skip the cold-start compile into an empty private numba cache (~25 s)")
+                    help="skip the cold-start compile into an empty private numba cache (3-4 minutes on a 2-core VM)")
     ap.add_argument("--no-cold-start", action="store_true", help="skip every cold-start subprocess")
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
