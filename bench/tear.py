@@ -517,8 +517,9 @@ def notes(res: dict) -> list[str]:
                    f"[z from, z to, crossings]: {b['blade_crossings_along_stroke']}")
         d = b["p50_ms"] - b["engine_step_only"]["p50_ms"]
         out.append(f"bunny_3365 2 mm stroke (w=0): tear_gesture's step_ms p50 is {d:.3f} ms above engine.step "
-                   f"alone ({b['p50_ms']:.3f} vs {b['engine_step_only']['p50_ms']:.3f} ms); the difference is "
-                   "sample_to_blade (pose to blade segment), which tear_gesture times inside the step")
+                   f"alone ({b['p50_ms']:.3f} vs {b['engine_step_only']['p50_ms']:.3f} ms, the blades precomputed "
+                   f"and timed right after); sample_to_blade (pose to blade segment), which tear_gesture times "
+                   f"inside the step, takes {res.get('sample_to_blade_us', 0.0):.1f} us of that when timed alone")
     sl = res.get("bunny_3365", {}).get("trimesh_slice")
     if sl and sl.get("fallback_reason"):
         out.append(f"trimesh slice: {sl['fallback_reason']} (shapely is not in uv.lock); timed {sl['function']}")
@@ -609,6 +610,12 @@ def main(argv=None) -> int:
             slicer.run(per_round_slice)
         timed_run(slab_t, slab_src, demo_gesture(), SLAB_WIDTH)
     res["compiles_during_timing"] = common.dispatcher_signatures() - sig1
+    # what tear_gesture does per sample before engine.step: the pose to a blade segment, timed alone
+    t0 = time.perf_counter()
+    for _ in range(20):
+        for s in g2.samples:
+            sample_to_blade(s, g2.tool.blade_length)
+    res["sample_to_blade_us"] = round((time.perf_counter() - t0) / (20 * len(g2.samples)) * 1e6, 2)
 
     for name in sources:
         src = sources[name]
