@@ -315,7 +315,8 @@ class StepPieces:
     motion: np.ndarray  # (3,) mean motion of the blade over the step
 
 
-#: the previous box of a stroke that has none yet (read only when has_prev is False: never)
+#: stands in for a box end a step has no use for: the previous one of a stroke's first box (pieces_kernel reads
+#: it only with has_prev) and the next one at width 0 (written only for a width > 0)
 NO_PREV = BoxEnd(np.zeros(4), np.zeros(4), np.zeros(4), np.zeros(4), np.zeros((2, 3)))
 
 

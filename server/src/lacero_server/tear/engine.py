@@ -206,11 +206,11 @@ class TearEngine:
                       p.tip_con, p.end_con, p.cap_con, p.corners, tol.motion, margin, b.planes, b.cons, b.ncons,
                       b.boxes, b.box_cons, b.nbox_cons, b.lo, b.hi, b.normal, b.motion, nxt.plane, nxt.tip_con,
                       nxt.end_con, nxt.cap_con, nxt.corners, g.origin, g.inv_cell, g.head, g.entry_face,
-                      g.entry_next, g.stamp, g.next_stamp(), self.grid_slack, g.cells, self._cand, m.vertex_pos,
-                      m.face_vert, m.face_alive, tol.snap_base, tol.snap_rel, tol.snap_cap, tol.plane, self._vmap,
-                      self._origin, self._first_new, self._bary_out, need_min, self._out_vpos, self._out_fvert,
-                      self._out_froot, self._out_fbary, self._out_removed, self._out_lip_v, self._out_lip_dir,
-                      self._counts, info)
+                      g.entry_next, g.stamp, g.next_stamp(), float(self.grid_slack), g.cells, self._cand,
+                      m.vertex_pos, m.face_vert, m.face_alive, tol.snap_base, tol.snap_rel, tol.snap_cap, tol.plane,
+                      self._vmap, self._origin, self._first_new, self._bary_out, need_min, self._out_vpos,
+                      self._out_fvert, self._out_froot, self._out_fbary, self._out_removed, self._out_lip_v,
+                      self._out_lip_dir, self._counts, info)
             status = info[PLAN_STATUS]
             if status == PLANNED:
                 if self._counts[kernels.STATUS] == kernels.OK:

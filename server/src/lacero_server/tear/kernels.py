@@ -1648,6 +1648,8 @@ def _cap_futile(lv_pos, lf_v, lf_alive, lf_root, lf_changed, nlf, cut, ncut, u, 
             nfs += 1
             before += _thin_score(_pt(lv_pos, lf_v[h, 0]), _pt(lv_pos, lf_v[h, 1]), _pt(lv_pos, lf_v[h, 2]),
                                   sin_fix)
+    if nfs == 0:
+        return False
     r0 = lf_root[hs[0]]
     r1 = lf_root[hs[nfs - 1]]
     stays = 0
