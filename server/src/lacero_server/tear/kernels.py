@@ -1684,6 +1684,18 @@ def _cap_futile(lv_pos, lf_v, lf_alive, lf_root, lf_changed, nlf, cut, ncut, u, 
 
 
 @njit(cache=True, nogil=True)
+def _plane_dist_min(lv_pos, u, v, t, planes):
+    """The distance of the point at t along edge uv from the nearest of ``planes`` (1e300 with none)."""
+    dmin = 1e300
+    for pl in range(planes.shape[0]):
+        sp = -planes[pl, 3]
+        for c in range(3):
+            sp += planes[pl, c] * (lv_pos[u, c] + t * (lv_pos[v, c] - lv_pos[u, c]))
+        dmin = min(dmin, abs(sp))
+    return dmin
+
+
+@njit(cache=True, nogil=True)
 def _fix_caps_under(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut,
                     snap_base, snap_rel, snap_cap, sin_fix, planes, plane_gap, plane_snap, ts, lim_lo, lim,
                     tries):
@@ -1734,8 +1746,16 @@ def _fix_caps_under(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, l
             if plane_snap < plane_gap:
                 nt = _cap_far_params(lv_pos[u], lv_pos[v], planes, plane_snap, sd, ts, nt)
         tries += 1
-        if _cap_futile(lv_pos, lf_v, lf_alive, lf_root, lf_changed, n1, cut, ncut, u, v, sin_fix):
-            continue  # (counted as a try all the same: the faces tried are those they were without the test)
+        # skipped (but counted as a try all the same, so the faces tried are those they were without these
+        # tests): a face with no point far enough from the planes for either tier below, and one no point helps
+        far = False
+        for k in range(nt):
+            dmin = _plane_dist_min(lv_pos, u, v, ts[k], planes)
+            if dmin >= plane_gap or (plane_snap < plane_gap and dmin >= plane_snap):
+                far = True
+                break
+        if not far or _cap_futile(lv_pos, lf_v, lf_alive, lf_root, lf_changed, n1, cut, ncut, u, v, sin_fix):
+            continue
         n0 = cnt[0]
         # scratch for _try_cap, in one allocation: the faces on uv, those at the new vertex, what it found
         # before any flip, and the faces it saves (few: a try changes only faces at the new vertex, and the undo
@@ -1768,12 +1788,7 @@ def _fix_caps_under(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, l
             if tier == 1 and (kept or best_k >= 0 or plane_snap >= plane_gap):
                 break
             for k in range(nt):
-                dmin = 1e300
-                for pl in range(planes.shape[0]):
-                    sp = -planes[pl, 3]
-                    for c in range(3):
-                        sp += planes[pl, c] * (lv_pos[u, c] + ts[k] * (lv_pos[v, c] - lv_pos[u, c]))
-                    dmin = min(dmin, abs(sp))
+                dmin = _plane_dist_min(lv_pos, u, v, ts[k], planes)
                 if (dmin < plane_gap) if tier == 0 else (dmin < plane_snap or dmin >= plane_gap):
                     continue
                 dk, qk, clean, nsv = _try_cap(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
