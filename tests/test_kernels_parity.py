@@ -65,9 +65,8 @@ class ChainedEngine(TearEngine):
 
     def _plan(self, prev, sample, stroke):
         m, tol = self.mesh, self.tol
-        margin = 2.0 * tol.snap_cap + 1e-9 * tol.extent
         pieces = step_pieces(prev.tip, prev.end, sample.tip, sample.end, self.width, stroke.box_end, tol.motion,
-                             margin)
+                             self.margin)
         if pieces is not None:
             cand = np.empty(m.face_capacity, np.int32)
             cand = cand[: self.grid.query(m.vertex_pos, m.face_vert, m.face_alive, pieces.lo, pieces.hi, cand,

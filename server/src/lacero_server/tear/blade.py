@@ -331,16 +331,11 @@ class PieceBuffers:
         self.box_cons = np.zeros((2, MAX_CONSTRAINTS, 4))
         self.nbox_cons = np.zeros(2, np.int64)
         self.lo, self.hi, self.normal, self.motion = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
-        self._views: dict[tuple[int, int], tuple] = {}  # (pieces, boxes) -> views of the used rows, made once
 
     def used(self, npieces: int, nboxes: int) -> tuple:
         """Views of the rows in use: planes, cons, ncons, boxes, box_cons, nbox_cons."""
-        views = self._views.get((npieces, nboxes))
-        if views is None:
-            views = (self.planes[:npieces], self.cons[:npieces], self.ncons[:npieces], self.boxes[:nboxes],
-                     self.box_cons[:nboxes], self.nbox_cons[:nboxes])
-            self._views[npieces, nboxes] = views
-        return views
+        return (self.planes[:npieces], self.cons[:npieces], self.ncons[:npieces], self.boxes[:nboxes],
+                self.box_cons[:nboxes], self.nbox_cons[:nboxes])
 
 
 def new_box_end() -> BoxEnd:

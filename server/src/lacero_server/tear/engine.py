@@ -112,6 +112,8 @@ class TearEngine:
         self.width = float(width)
         self.record_lips = record_lips
         self.tol = tolerances or Tolerances.for_extent(mesh.extent())
+        #: how far beyond the swept region a step's query box reaches (a snap reaches 2 snap caps)
+        self.margin = 2.0 * self.tol.snap_cap + 1e-9 * self.tol.extent
         faces = mesh.alive_faces()
         fv = mesh.face_vert[faces]
         edge = np.linalg.norm(mesh.vertex_pos[fv] - mesh.vertex_pos[np.roll(fv, 1, axis=1)], axis=-1)
@@ -198,12 +200,11 @@ class TearEngine:
             self._vmap = np.full(m.vertex_capacity, -1, np.int32)
         p = stroke.box_end or NO_PREV
         nxt = stroke.spare if self.width > 0 else NO_PREV
-        margin = 2.0 * tol.snap_cap + 1e-9 * tol.extent
         need_min = 0
         info = self._info
         while True:
             plan_tear(prev.tip, prev.end, sample.tip, sample.end, self.width, stroke.box_end is not None, p.plane,
-                      p.tip_con, p.end_con, p.cap_con, p.corners, tol.motion, margin, b.planes, b.cons, b.ncons,
+                      p.tip_con, p.end_con, p.cap_con, p.corners, tol.motion, self.margin, b.planes, b.cons, b.ncons,
                       b.boxes, b.box_cons, b.nbox_cons, b.lo, b.hi, b.normal, b.motion, nxt.plane, nxt.tip_con,
                       nxt.end_con, nxt.cap_con, nxt.corners, g.origin, g.inv_cell, g.head, g.entry_face,
                       g.entry_next, g.stamp, g.next_stamp(), float(self.grid_slack), g.cells, self._cand,
