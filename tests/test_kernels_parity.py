@@ -772,6 +772,19 @@ def creased_cap(cap, changed=(0,)):
     return (*mesh, cut, planar_area(roots[0]) + planar_area(roots[1]))
 
 
+def fix_apexes(loc, roots, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut,
+               cap, origin=None, bary_out=math.inf):
+    """kernels._fix_apexes on a planar local mesh whose root faces ``roots`` (corner names) are the tissue's
+    faces, at its vertices' places; ``origin`` lists the input face each root was cut from (its own by
+    default)."""
+    vertex_pos = lv_pos.copy()
+    face_vert = np.array([[loc[g] for g in r] for r in roots], np.int64)
+    cand = np.arange(len(roots), dtype=np.int64)
+    face_origin = np.arange(len(roots), dtype=np.int64) if origin is None else np.asarray(origin, np.int64)
+    return kernels._fix_apexes(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, lf_alive, lf_root,
+                               lf_tag, lf_bary, lf_changed, cnt, cut, ncut, cap, bary_out)
+
+
 def test_a_new_point_just_beyond_a_snap_from_a_long_edge_is_moved_onto_it():
     """After random strokes on the creased box (seed 101, step 36), in the plane: the cut P -> X -> Q turns at X,
     a point the step made 0.96 snap caps from the root's long edge AB, beyond the snap. The cap (A, B, X) has
@@ -787,8 +800,8 @@ def test_a_new_point_just_beyond_a_snap_from_a_long_edge_is_moved_onto_it():
     assert_cap_splits_leave_a_sliver(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
                                      cut, cap)
     n_in = cnt[0]
-    assert kernels._fix_apexes(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, 2,
-                               cap) == 0
+    assert fix_apexes(loc, ["ABC", "ANB"], lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
+                      cut, 2, cap) == 0
     assert cnt[0] == n_in  # no new point: X moved
     np.testing.assert_allclose(lv_pos[loc["X"]], (0.073, 0.0, 0.0), rtol=0, atol=1e-15)
     fa = np.flatnonzero(lf_alive[:cnt[1]])
@@ -799,9 +812,62 @@ def test_a_new_point_just_beyond_a_snap_from_a_long_edge_is_moved_onto_it():
     loc, roots, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, area = \
         creased_cap(cap)
     before = lv_pos.copy()
-    assert kernels._fix_apexes(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, 2,
-                               cap) == 0
+    assert fix_apexes(loc, ["ABC", "ANB"], lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
+                      cut, 2, cap) == 0
     np.testing.assert_array_equal(lv_pos, before)
+
+
+# The cap of the test above, with its root ABC cut by an earlier step along A -> D through X (D on BC): X, a
+# point this step made on that edge, has faces in both roots, ABD and ADC.
+TWO_ROOT_XY = {"A": (0.0, 0.0), "B": (155.0, 0.0), "C": (124.0, 62.0), "D": (155.0 - 31.0 * 0.96 * 155.0 / 73.48 / 62.0,
+                                                                      0.96 * 155.0 / 73.48), "X": (73.0, 0.96),
+               "N": (77.0, -60.0)}
+TWO_ROOT_TRIS = [("ABX", 0), ("XBD", 0), ("AXC", 1), ("XDC", 1), ("ANB", 2)]
+
+
+@pytest.mark.parametrize("case", ["one input face", "two input faces", "bary_out"])
+def test_a_new_point_on_an_edge_between_two_roots_moves_onto_the_long_edge(case):
+    """A cap (A, B, X) as above, X on the edge an earlier step made inside the input face (ABD and ADC are both
+    cut from ABC). Moving X onto AB mends it: X's coordinates in ABD are those of AB's ends, interpolated; in ADC
+    they are extrapolated, just outside its edge AD, and still give X's place (exact for attributes linear
+    across the input face). Where the two roots were cut from different input faces, or the extrapolation
+    reaches beyond ``bary_out``, X stays."""
+    cap = 1e-3
+    loc, roots, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt = planar_local_mesh(
+        TWO_ROOT_XY, ["ABD", "ADC", "ANB"], TWO_ROOT_TRIS, cap, changed=(0, 1))
+    np.testing.assert_allclose(np.cross(lv_pos[loc["D"]] - lv_pos[loc["A"]], lv_pos[loc["X"]] - lv_pos[loc["A"]])[2],
+                               0.0, atol=1e-18)  # X on AD
+    lv_glob[loc["X"]] = -1  # made by the step
+    area = sum(planar_area(r) for r in roots)
+    assert reference_min_angle_sine(*lv_pos[lf_v[0]]) < kernels._SIN_1DEG
+    before = lv_pos.copy()
+    origin, bary_out = {"one input face": ([0, 0, 1], math.inf), "two input faces": ([0, 1, 2], math.inf),
+                        "bary_out": ([0, 0, 1], 1e-3)}[case]
+    cut = np.zeros((1, 3), np.int64)
+    assert fix_apexes(loc, ["ABD", "ADC", "ANB"], lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
+                      lf_changed, cnt, cut, 0, cap, origin, bary_out) == 0
+    fa = np.flatnonzero(lf_alive[:cnt[1]])
+    if case != "one input face":
+        np.testing.assert_array_equal(lv_pos, before)
+        assert len(fa) == len(TWO_ROOT_TRIS)
+        return
+    np.testing.assert_allclose(lv_pos[loc["X"]], (0.073, 0.0, 0.0), rtol=0, atol=1e-15)
+    assert len(fa) == len(TWO_ROOT_TRIS)  # the cap went, the face across AB was split in two
+    assert min(reference_min_angle_sine(*lv_pos[f]) for f in lf_v[fa]) > kernels._SIN_1DEG
+    for f in fa:  # every corner where its root's coordinates say, interpolated or extrapolated
+        np.testing.assert_allclose(lf_bary[f] @ roots[lf_root[f]], lv_pos[lf_v[f]], atol=1e-15)
+    x_in = {int(lf_root[f]): lf_bary[f][lf_v[f] == loc["X"]][0] for f in fa}
+    assert x_in[0].min() >= 0.0 and x_in[2].min() >= 0.0  # inside ABD and ANB
+    ad = lv_pos[loc["D"]] - lv_pos[loc["A"]]
+
+    def beyond_ad(g):
+        return np.cross(ad, lv_pos[loc[g]] - lv_pos[loc["A"]])[2] / np.linalg.norm(ad)
+
+    # just outside ADC: C's coordinate is X's distance beyond AD over C's
+    assert x_in[1][2] == pytest.approx(beyond_ad("X") / beyond_ad("C"), rel=1e-9) and -0.02 < x_in[1][2] < 0.0
+    assert sum(planar_area(lv_pos[lf_v[f]]) for f in fa) == pytest.approx(area, rel=1e-12)
+    _, count = edge_counts(lf_v[fa])
+    assert count.max() <= 2
 
 
 def test_a_cap_whose_apex_cannot_move_is_flipped_across_the_root_edge():
@@ -971,7 +1037,6 @@ def test_an_apex_is_not_moved_where_a_face_at_it_would_go_flat():
     the edge uv while another face at x, (p, u, x), has p on the line through u and v. The move would still
     leave fewer faces under 1 degree (the cap goes, and the flat face counts as one sliver), so it must be
     refused outright: x stays, and no face is flat."""
-    from lacero_server.tear import kernels
     cap = 1e-3
     # p a hair off the line, as rounding put it there: the face does not fold, it goes flat
     xy = {"p": (-30.0, 1e-7), "u": (0.0, 0.0), "v": (100.0, 0.0), "x": (40.0, 0.5), "C": (40.0, 60.0),
@@ -982,11 +1047,54 @@ def test_an_apex_is_not_moved_where_a_face_at_it_would_go_flat():
     lv_glob[loc["x"]] = -1  # made by the step
     assert all(planar_area(lv_pos[f]) > 0 for f in lf_v[:cnt[1]])
     before = lv_pos.copy()
-    assert kernels._fix_apexes(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
-                               np.zeros((1, 3), np.int64), 0, cap) == 0
+    assert fix_apexes(loc, ["pvC", "pNv"], lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
+                      np.zeros((1, 3), np.int64), 0, cap) == 0
     np.testing.assert_array_equal(lv_pos, before)
     fa = np.flatnonzero(lf_alive[:cnt[1]])
     assert min(reference_min_angle_sine(*lv_pos[f]) for f in lf_v[fa]) > 1e-6
+
+
+# -- the record's order ------------------------------------------------------------------------------------------
+
+
+def reference_homes_first(faces, bary, new):
+    """The order of :func:`kernels._homes_first`, told plainly: the first face left that is ready (each of its
+    new vertices inside its root, or written before) goes next, or the first face left when none is."""
+    left = list(range(len(faces)))
+    order, written = [], set()
+
+    def ready(i):
+        return all(v not in new or v in written or -bary[i][c].min() <= 1e-9 for c, v in enumerate(faces[i]))
+
+    while left:
+        i = next((i for i in left if ready(i)), left[0])
+        left.remove(i)
+        order.append(i)
+        written.update(faces[i])
+    return order
+
+
+def test_the_record_writes_each_new_vertex_first_inside_its_root_as_the_reference_orders():
+    """Random faces over 8 vertices, some new, some corners outside their root: the kernel's order is the
+    reference's. Most draws need no change; the rest are reordered, and then every new vertex with a face it
+    lies inside is first written in one, unless a cycle leaves none ready."""
+    rng = np.random.default_rng(3)
+    moved = 0
+    for _ in range(300):
+        nlv, nf = 8, int(rng.integers(1, 12))
+        lf_v = np.array([rng.choice(nlv, 3, replace=False) for _ in range(nf)], np.int64)
+        lf_bary = rng.dirichlet(np.ones(3), size=(nf, 3))
+        outside = rng.random((nf, 3)) < 0.15
+        lf_bary[outside, 0] -= 0.05 + lf_bary[outside, 0]  # just outside the root
+        lv_glob = np.where(rng.random(nlv) < 0.6, -1, np.arange(nlv))
+        fs = rng.permutation(nf)[: int(rng.integers(1, nf + 1))].astype(np.int64)
+        got = fs.copy()
+        kernels._homes_first(lf_v, lf_bary, lv_glob, got, len(got), nlv)
+        new = {v for v in range(nlv) if lv_glob[v] < 0}
+        want = fs[reference_homes_first([lf_v[f].tolist() for f in fs], [lf_bary[f] for f in fs], new)]
+        np.testing.assert_array_equal(got, want)
+        moved += not np.array_equal(got, fs)
+    assert 20 < moved < 300
 
 
 # -- straight lips ---------------------------------------------------------------------------------------------

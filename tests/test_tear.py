@@ -354,6 +354,19 @@ def test_skin_influences_stay_one_per_vertex_with_more_joints_than_four():
             assert np.array_equal(j[inp], top[verts[inp]]) and np.array_equal(w[inp], vw[verts[inp]])
 
 
+def assert_new_vertices_first_written_inside(results):
+    """Each vertex a step made, with a face written whose root it lies inside, is first written in such a face:
+    its attributes, skin influences and particles come from its first written corner. Before the record was
+    ordered so, a cap flipped across a root edge left one vertex first written 0.16 outside (creased box, seed
+    103, width 0.002, step 37)."""
+    for i, r in enumerate(results):
+        rec = r.record
+        for v in rec.vertex_ids:
+            rows, corners = np.nonzero(rec.face_vert == v)
+            out = -rec.face_bary[rows, corners].min(axis=1)
+            assert out[0] <= 1e-9 or (out > 1e-9).all(), f"step {i}: vertex {v} first written {out[0]:.3g} outside"
+
+
 def shreds_afloat(mesh, results, faces_in, snap) -> int:
     """Faces afloat (no edge shared) beyond the input's, less the fragments a width-0 cut freed: a fragment has a
     corner more than two snaps off the plane of the step that wrote it (the cut went through its old face). A
@@ -401,6 +414,7 @@ def test_random_strokes_over_many_seeds_keep_every_invariant(width):
             if n > 0:
                 afloat[(name, seed)] = n
             assert engine.defects == 0
+            assert_new_vertices_first_written_inside(results)
             if (n := new_slivers(mesh, pos, faces)) > 0:
                 left[(name, seed)] = n
     assert not left, f"new faces under 1 degree: {left}"
@@ -415,13 +429,16 @@ def test_random_strokes_on_the_shared_models_tear_every_chord(name):
     on the bunny with seeds 0, 4, 5 and 6). It now walks the plane through both ends. No face is left afloat:
     on the bunny with seed 8, a long thin face kept beside the gap lost both neighbours and had the tissue's
     boundary on its third side, beyond the faces plan_step keeps; it is a shred now that such an edge is
-    checked among all the faces queried. Faces under 1 degree are not asked about here: random strokes over
-    these meshes still leave some (11 on the bunny over ten seeds), which is the issue's open point."""
+    checked among all the faces queried. Each new vertex is first written inside its root. Faces under 1 degree
+    are not asked about here: random strokes over these meshes still leave some (8 on the bunny over ten seeds,
+    11 before points on an edge between two roots moved), which is the issue's open point."""
     tm = trimesh.load(shared_model(name), process=False)
     pos, faces = np.asarray(tm.vertices, float), np.asarray(tm.faces)
     for seed in range(9):
-        mesh, engine, _, _ = random_strokes(lambda: (pos, faces), np.random.default_rng(seed), 0.002)
+        results = []
+        mesh, engine, _, _ = random_strokes(lambda: (pos, faces), np.random.default_rng(seed), 0.002, results=results)
         assert engine.defects == 0, f"seed {seed}"
+        assert_new_vertices_first_written_inside(results)
         assert_valid(mesh, pos, faces, new_slivers=len(faces))
         assert isolated_face_count(live(mesh)[1]) <= isolated_face_count(faces), f"seed {seed}: a face afloat"
 

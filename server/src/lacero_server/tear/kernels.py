@@ -1840,8 +1840,12 @@ def _fix_caps(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_chan
 # from a long edge of the face it ends up in, which leaves a cap under 1 degree at that edge's ends: no split
 # of the edge mends it (each half keeps an angle under 1 degree at its far end, and the faces across are too
 # far for a flip to help), nor any point inside. Moving the new point onto the edge does, within the snap
-# cap, where all its faces are cut from one root (so its barycentric coordinates stay exact): the cap then
-# has no area and goes, and the face across the edge is split at the point.
+# cap, where all its faces are cut from one input face: the cap then has no area and goes, and the face across
+# the edge is split at the point. In the cap's root the point's coordinates are those of the edge's ends,
+# interpolated; in another root of that input face (the point lay on an edge an earlier step made inside it)
+# they are extrapolated, which is exact for attributes linear across the input face, and limited by bary_out
+# for renormalised ones as where a point is dropped (below). The cap's root keeps the point inside, and the
+# record writes it first there (:func:`_homes_first`).
 
 _MAX_APEXES = 4  # most caps one step tries to mend so
 
@@ -1854,11 +1858,26 @@ def _cross_dot(pa, pb, pc, n):
 
 
 @njit(cache=True, nogil=True)
-def _fix_apexes(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut, snap_cap):
+def _on_open_cut(lf_v, fs, n, cut, ncut, x):
+    """Whether x, with faces ``fs[:n]``, lies on a cut edge that still has a face on both sides (a width-0 cut,
+    before the split)."""
+    for j in range(n):
+        h = fs[j]
+        for i in range(3):
+            y = lf_v[h, i]
+            if y != x and _is_cut(cut, ncut, x, y) and _faces_on_edge(lf_v, fs, n, x, y) >= 2:
+                return True
+    return False
+
+
+@njit(cache=True, nogil=True)
+def _fix_apexes(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
+                lf_changed, cnt, cut, ncut, snap_cap, bary_out):
     """Move the new widest corner of changed faces under 1 degree onto the opposite edge (see above), where it
-    is nearer than ``snap_cap`` and that leaves fewer faces under 1 degree. Returns 0, or a negative status on
-    a full buffer."""
+    is nearer than ``snap_cap`` and that leaves fewer faces under 1 degree, its coordinates in the roots of its
+    other faces no farther than ``bary_out`` outside them. Returns 0, or a negative status on a full buffer."""
     tries = 0
+    bo = np.empty(3)
     f = 0
     while f < cnt[1] and tries < _MAX_APEXES:
         ff = f
@@ -1883,15 +1902,20 @@ def _fix_apexes(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_ch
         nrm = np.empty((nlf, 3))
         m = 0
         same = True
+        roots = 1  # the roots of x's faces, ff's first
+        origin = face_origin[cand[lf_root[ff]]]
         for g in range(nlf):
             if lf_alive[g] and (lf_v[g, 0] == x or lf_v[g, 1] == x or lf_v[g, 2] == x):
                 if lf_root[g] != lf_root[ff]:
-                    same = False
-                    break
+                    if face_origin[cand[lf_root[g]]] != origin:
+                        same = False
+                        break
+                    roots += 1
                 inc[m] = g
                 m += 1
-        if not same:
-            continue
+        if not same or (roots > 1 and _on_open_cut(lf_v, inc, m, cut, ncut, x)):
+            continue  # (the split along a cut would give each side a copy of x, maybe in other roots only)
+        xb = np.empty((m, 3))  # x's coordinates in each face's root, after the move
         # across uv: a face to split at x, or none on a cut edge, which a destructive step's gap opened
         g, jg = _edge_partner(lf_v, lf_alive, nlf, u, v)
         if (g >= 0) == _is_cut(cut, ncut, u, v):
@@ -1936,6 +1960,21 @@ def _fix_apexes(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_ch
             else:
                 after += _thin_score(_pt(lv_pos, v), _pt(lv_pos, x), _pt(lv_pos, w), _SIN_1DEG)
                 after += _thin_score(_pt(lv_pos, x), _pt(lv_pos, u), _pt(lv_pos, w), _SIN_1DEG)
+        if ok and roots > 1:
+            for j in range(m):
+                r = lf_root[inc[j]]
+                if r == lf_root[ff]:
+                    continue
+                rt = cand[r]
+                if not _barycentric(lv_pos[x], vertex_pos[face_vert[rt, 0]], vertex_pos[face_vert[rt, 1]],
+                                    vertex_pos[face_vert[rt, 2]], bo):
+                    ok = False
+                    break
+                if max(-bo[0], max(-bo[1], -bo[2])) > bary_out or max(bo[0], max(bo[1], bo[2])) - 1.0 > bary_out:
+                    ok = False
+                    break
+                for k in range(3):
+                    xb[j, k] = bo[k]
         if not ok or after >= before:
             lv_pos[x, 0] = old0
             lv_pos[x, 1] = old1
@@ -1952,10 +1991,15 @@ def _fix_apexes(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_ch
         for j in range(m):
             h2 = inc[j]
             for i in range(3):
-                if lf_v[h2, i] == x:
+                if lf_v[h2, i] != x:
+                    continue
+                if lf_root[h2] == lf_root[ff]:
                     lf_bary[h2, i, 0] = bx0
                     lf_bary[h2, i, 1] = bx1
                     lf_bary[h2, i, 2] = bx2
+                else:
+                    for k in range(3):
+                        lf_bary[h2, i, k] = xb[j, k]
         lf_alive[ff] = False
         lf_changed[ff] = True
     return 0
@@ -2911,9 +2955,9 @@ def _box_violation(lv_pos, lf_v, f, x, cons, ncons, tol):
 
 
 @njit(cache=True, nogil=True)
-def _mend(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt,
-          cut, ncut_box, snap_base, snap_rel, snap_cap, snap_plane, sin_steiner, cap_planes, planes, boxes, nboxes, lo,
-          hi, near):
+def _mend(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
+          lf_changed, cnt, cut, ncut_box, snap_base, snap_rel, snap_cap, snap_plane, sin_steiner, cap_planes, planes,
+          boxes, nboxes, lo, hi, near, bary_out):
     """The quality passes after the cut, in order: Steiner points for faces under ``sin_steiner``, cap splits
     under 3 degrees (their points kept from ``cap_planes``), apexes, rungs, flips across root edges, merges of
     close points. Returns 0, or a negative status on a full buffer."""
@@ -2925,8 +2969,8 @@ def _mend(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root,
                   snap_base, snap_rel, snap_cap, _SIN_FIX, cap_planes, 2.0 * snap_plane, snap_plane)
     if r < 0:
         return r
-    r = _fix_apexes(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut_box[0],
-                    snap_cap)
+    r = _fix_apexes(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag,
+                    lf_bary, lf_changed, cnt, cut, ncut_box[0], snap_cap, bary_out)
     if r < 0:
         return r
     r = _fix_needles(lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, cut, ncut_box,
@@ -3646,6 +3690,56 @@ def _keep_faces_attached(lv_pos, lv_glob, lf_v, lf_alive, cnt, cut, ncut_box, pl
 
 
 @njit(cache=True, nogil=True)
+def _corner_outside(lf_bary, f, c):
+    """How far corner c of face f lies outside the face's root, in barycentric terms (<= 0: inside)."""
+    return max(-lf_bary[f, c, 0], max(-lf_bary[f, c, 1], -lf_bary[f, c, 2]))
+
+
+@njit(cache=True, nogil=True)
+def _homes_first(lf_v, lf_bary, lv_glob, fs, n, nlv):
+    """Order the faces to write, ``fs[:n]``, so that each vertex the step made is first written in a face whose
+    root it lies inside: a new vertex's attributes, skin influences and particles come from its first written
+    corner (see :class:`TissueMesh`), and extrapolated coordinates would give it negative weights. A pass may
+    leave a vertex outside the root of a face it writes first (a cap flipped across a root edge, a point moved
+    onto an edge of another root). A face is ready when each of its new vertices lies inside its root or was
+    written before; the first face left that is ready is written next, or the first face left when none is (a
+    vertex outside every root it is written in). Nearly every step keeps its order."""
+    late = False
+    for i in range(n):
+        f = fs[i]
+        for c in range(3):
+            if lv_glob[lf_v[f, c]] < 0 and _corner_outside(lf_bary, f, c) > _BARY_IN:
+                late = True
+    if not late:
+        return
+    written = np.zeros(nlv, np.bool_)
+    done = np.zeros(n, np.bool_)
+    order = np.empty(n, np.int64)
+    for k in range(n):
+        pick = -1
+        for i in range(n):
+            if done[i]:
+                continue
+            if pick < 0:
+                pick = i  # the first face left, if none is ready
+            f = fs[i]
+            ready = True
+            for c in range(3):
+                x = lf_v[f, c]
+                if lv_glob[x] < 0 and not written[x] and _corner_outside(lf_bary, f, c) > _BARY_IN:
+                    ready = False
+            if ready:
+                pick = i
+                break
+        done[pick] = True
+        order[k] = fs[pick]
+        for c in range(3):
+            written[lf_v[fs[pick], c]] = True
+    for i in range(n):
+        fs[i] = order[i]
+
+
+@njit(cache=True, nogil=True)
 def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons, nbox_cons, nboxes, lo, hi,
               snap_base, snap_rel, snap_cap, snap_plane, vmap, face_origin, first_new, bary_out,
               out_vpos, out_fvert, out_froot, out_fbary, out_removed, out_lip_v, out_lip_dir, counts):
@@ -3759,9 +3853,9 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
     nlip_box = np.zeros(1, np.int64)
     if nboxes == 0:
         # Steiner points before the split: the cavities then see one vertex per cut vertex
-        r = _mend(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
-                  lf_changed, cnt, cut, ncut_box, snap_base, snap_rel, snap_cap, snap_plane, _SIN_FIX, planes, planes,
-                  boxes, nboxes, lo, hi, near)
+        r = _mend(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag,
+                  lf_bary, lf_changed, cnt, cut, ncut_box, snap_base, snap_rel, snap_cap, snap_plane, _SIN_FIX, planes,
+                  planes, boxes, nboxes, lo, hi, near, bary_out)
         if r < 0:
             counts[STATUS] = r
             return
@@ -3802,9 +3896,9 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
         # too: a face the step leaves at a few degrees beside the gap is cut by the next box's sides or cap
         # into a needle that only rungs can mend, and not always. Cap points keep away from the slab's two
         # sides, which the next step cuts along.
-        r = _mend(vertex_pos, face_vert, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary,
-                  lf_changed, cnt, cut, ncut_box, snap_base, snap_rel, snap_cap, snap_plane, _SIN_1DEG,
-                  planes[:2], planes, boxes, nboxes, lo, hi, near)
+        r = _mend(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag,
+                  lf_bary, lf_changed, cnt, cut, ncut_box, snap_base, snap_rel, snap_cap, snap_plane, _SIN_1DEG,
+                  planes[:2], planes, boxes, nboxes, lo, hi, near, bary_out)
         if r < 0:
             counts[STATUS] = r
             return
@@ -3840,12 +3934,16 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
         if lf_changed[ci] or not lf_alive[ci]:
             out_removed[nrem] = cand[ci]
             nrem += 1
-    nout = 0
+    written = np.empty(cnt[1], np.int64)
+    nw = 0
     for f in range(cnt[1]):
-        if not lf_alive[f] or not lf_changed[f]:
-            continue
-        if f < nc and not lf_changed[f]:
-            continue
+        if lf_alive[f] and lf_changed[f]:
+            written[nw] = f
+            nw += 1
+    _homes_first(lf_v, lf_bary, lv_glob, written, nw, nlv)
+    nout = 0
+    for w in range(nw):
+        f = written[w]
         for i in range(3):
             out_fvert[nout, i] = out_id[lf_v[f, i]]
             for k in range(3):
