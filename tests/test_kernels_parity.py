@@ -1012,6 +1012,31 @@ def test_a_cap_whose_flip_would_fold_gets_a_point_inside_the_quad():
     assert count.max() <= 2
 
 
+def test_a_cap_whose_flip_would_fold_gets_a_point_inside_the_quad_within_one_root():
+    """The cap and quad of the test above inside one root (P, Q, R): the same point inside the quad mends the
+    cap, every corner inside the root. (Per step on random strokes, such quads inside one root took the faces
+    under 1 degree that steps wrote from 88 to 83, and no step wrote more.)"""
+    cap = 1e-3
+    xy = {"u": (0.0, 0.0), "v": (28.887, 0.0), "a": (6.94, 0.205), "c": (52.303, -2.808), "P": (-10.0, -20.0),
+          "Q": (70.0, -20.0), "R": (20.0, 40.0)}
+    loc, roots, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt = planar_local_mesh(
+        xy, ["PQR"], [("uva", 0), ("vuc", 0)], cap)
+    area = sum(planar_area(lv_pos[f]) for f in lf_v[:2])
+    assert reference_min_angle_sine(*lv_pos[lf_v[0]]) < kernels._SIN_1DEG
+    vertex_pos = lv_pos.copy()
+    face_vert = np.array([[loc[g] for g in "PQR"]], np.int64)
+    assert kernels._flip_caps_across(vertex_pos, face_vert, np.array([0], np.int64), lv_pos, lv_glob, lf_v,
+                                     lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, np.zeros((1, 3), np.int64),
+                                     0, cap) == 0
+    s = len(xy)
+    assert cnt[0] == s + 1 and lv_glob[s] == -1  # one point made
+    fa = np.flatnonzero(lf_alive[:cnt[1]])
+    assert len(fa) == 4 and (lf_root[fa] == 0).all() and lf_changed[fa].all()
+    assert (lf_v[fa] == s).any(axis=1).all()
+    assert min(reference_min_angle_sine(*lv_pos[f]) for f in lf_v[fa]) > kernels._SIN_1DEG
+    assert_patch_is_sound(lv_pos, lf_v, lf_bary, lf_root, fa, roots, area)
+
+
 @pytest.mark.parametrize("changed, flipped", [((1,), True), ((), False)])
 def test_a_cap_an_earlier_step_left_is_flipped_beside_a_face_this_step_changed(changed, flipped):
     """The cap of the cross-root flip test above, left by an earlier step: it is flipped when this step changed

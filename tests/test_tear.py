@@ -430,7 +430,7 @@ def test_random_strokes_on_the_shared_models_tear_every_chord(name):
     on the bunny with seed 8, a long thin face kept beside the gap lost both neighbours and had the tissue's
     boundary on its third side, beyond the faces plan_step keeps; it is a shred now that such an edge is
     checked among all the faces queried. Each new vertex is first written inside its root. Faces under 1 degree
-    are not asked about here: random strokes over these meshes still leave some (8 on the bunny over ten seeds,
+    are not asked about here: random strokes over these meshes still leave some (9 on the bunny over ten seeds,
     11 before points on an edge between two roots moved), which is the issue's open point."""
     tm = trimesh.load(shared_model(name), process=False)
     pos, faces = np.asarray(tm.vertices, float), np.asarray(tm.faces)
