@@ -211,22 +211,29 @@ def test_grazing_blade_keeps_the_mesh_valid():
 RANDOM_MESHES = {"sphere": lambda: icosphere(3, 0.05), "creased": creased, "thin plate": thin_sheet}
 
 
-def random_strokes(mesh_fn, rng, width=0.0, strokes=6, results=None, corner_attr=None):
-    """Six straight strokes in 2 mm steps between random points, each with a random blade direction; each step's
-    StepResult goes into ``results`` when a list is given."""
-    pos, faces = mesh_fn()
+def random_blades(pos, rng, strokes=6):
+    """The blades of :func:`random_strokes` over a mesh with vertices ``pos``: for each stroke (drawn as it is
+    reached), the list of (tip, end) of its 2 mm steps."""
     lo, hi = pos.min(0), pos.max(0)
-    mesh = TissueMesh(pos, faces, corner_attr)
-    engine = TearEngine(mesh, width=width)
     for _ in range(strokes):
         a = lo + (hi - lo) * rng.uniform(0.2, 0.8, 3)
         b = lo + (hi - lo) * rng.uniform(0.2, 0.8, 3)
         axis = rng.normal(size=3)
         axis /= np.linalg.norm(axis)
         length = float((hi - lo).max())
-        for pnt in line(a, b, 0.002):
-            tip = np.asarray(pnt) - 0.5 * length * axis
-            r = engine.step(BladeSample(tip, tip + length * axis, True))
+        tips = [np.asarray(pnt) - 0.5 * length * axis for pnt in line(a, b, 0.002)]
+        yield [(tip, tip + length * axis) for tip in tips]
+
+
+def random_strokes(mesh_fn, rng, width=0.0, strokes=6, results=None, corner_attr=None):
+    """Six straight strokes in 2 mm steps between random points, each with a random blade direction; each step's
+    StepResult goes into ``results`` when a list is given."""
+    pos, faces = mesh_fn()
+    mesh = TissueMesh(pos, faces, corner_attr)
+    engine = TearEngine(mesh, width=width)
+    for stroke in random_blades(pos, rng, strokes):
+        for tip, end in stroke:
+            r = engine.step(BladeSample(tip, end, True))
             if results is not None:
                 results.append(r)
         engine.end_stroke()
