@@ -1902,7 +1902,7 @@ def _fix_apexes(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v,
         nrm = np.empty((nlf, 3))
         m = 0
         same = True
-        roots = 1  # the roots of x's faces, ff's first
+        roots = 1  # 1 + how many faces at x have a root other than ff's (all of ff's input face)
         origin = face_origin[cand[lf_root[ff]]]
         for g in range(nlf):
             if lf_alive[g] and (lf_v[g, 0] == x or lf_v[g, 1] == x or lf_v[g, 2] == x):
