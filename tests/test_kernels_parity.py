@@ -1306,6 +1306,91 @@ def test_points_off_a_straight_lip_or_between_input_faces_stay(case):
         assert {loc[g] for g in LIP_CHAIN} - used == {loc[g] for g in LIP_CHAIN[1:4] + LIP_CHAIN[5:-1]}
 
 
+# After random strokes on the shared bunny (2 mm gap, seed 4, step 446): the end of the gap crosses a fan of
+# faces an earlier step left at X, and this step's points on that straight end, one on each fan edge, are fanned
+# to X at a degree or less. Each point lies on an edge between two of the fan's faces (the step's roots), so the
+# face a drop leaves has one of its new corners outside its root.
+FAN_YS = (-30.0, -20.0, -10.0, 9.5, 10.0, 20.0, 30.0)  # the old fan's edges from X end at (100, y)
+
+
+def test_points_this_step_made_on_a_straight_lip_across_roots_are_dropped():
+    """The fan's points p0 .. p6, made by this step on the gap's straight end (x = 40), were kept when dropping
+    one would give a new face a corner the step made outside its root: (X, p3, p4) stayed at 0.28 degrees. Now
+    p2, p3 and p4 are dropped, as each of their neighbours keeps a face whose root holds its corners the step
+    made (its home, which the record writes first). p1 and p5 stay: p0 and p6 would lose theirs, and the new
+    face's root would not hold both its points. The faces left are (X, p0, p1), (X, p1, p5) and (X, p5, p6),
+    their coordinates giving their corners back, and each point is first written in a face whose root holds
+    it."""
+    cap = 1e-3
+    xy = {"X": (0.0, 0.0)}
+    xy.update({f"q{j}": (100.0, y) for j, y in enumerate(FAN_YS)})
+    xy.update({f"p{j}": (40.0, 0.4 * y) for j, y in enumerate(FAN_YS)})
+    roots = [("X", f"q{j}", f"q{j + 1}") for j in range(len(FAN_YS) - 1)]
+    tris = [(("X", f"p{j}", f"p{j + 1}"), j) for j in range(len(FAN_YS) - 1)]
+    loc, rpos, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt = planar_local_mesh(
+        xy, roots, tris, cap, changed=range(len(roots)), nv=24, nf=24)
+    for j in range(len(FAN_YS)):
+        lv_glob[loc[f"p{j}"]] = -1  # made by this step
+    before = [reference_min_angle_sine(*lv_pos[lf_v[f]]) for f in range(len(tris))]
+    assert min(before) < np.sin(np.radians(0.3))
+    vertex_pos = np.zeros((200, 3))
+    for g, i in loc.items():
+        if lv_glob[i] >= 0:
+            vertex_pos[lv_glob[i]] = lv_pos[i]
+    face_vert = np.array([[lv_glob[loc[g]] for g in t] for t in roots], np.int32)
+    lip = (loc, rpos, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, vertex_pos,
+           face_vert, np.arange(len(roots), dtype=np.int32), np.zeros(len(roots), np.int32))
+    fa = drop_straight_points(cap, lip)
+    faces = {frozenset(lf_v[f].tolist()) for f in fa}
+    assert faces == {frozenset(loc[g] for g in t) for t in (("X", "p0", "p1"), ("X", "p1", "p5"), ("X", "p5", "p6"))}
+    assert min(reference_min_angle_sine(*lv_pos[lf_v[f]]) for f in fa) > np.sin(np.radians(5.0))
+    assert sum(planar_area(lv_pos[lf_v[f]]) for f in fa) == pytest.approx(
+        sum(planar_area(lv_pos[lf_v[f]]) for f in range(len(tris))), rel=1e-12)
+    for f in fa:
+        np.testing.assert_allclose(lf_bary[f] @ rpos[lf_root[f]], lv_pos[lf_v[f]], rtol=0, atol=1e-15)
+        assert planar_area(lv_pos[lf_v[f]]) > 0
+    middle = next(f for f in fa if loc["p1"] in lf_v[f] and loc["p5"] in lf_v[f])
+    assert lf_bary[middle].min() < -1e-3  # one of its points is extrapolated
+    # each point left is inside the root of a face it keeps, and that face goes first
+    order = np.array(fa, np.int64)
+    kernels._homes_first(lf_v, lf_bary, lv_glob, order, len(order), cnt[0])
+    seen = set()
+    for f in order:
+        for c in range(3):
+            x = int(lf_v[f, c])
+            if lv_glob[x] < 0 and x not in seen:
+                assert lf_bary[f, c].min() >= -1e-12, f"p{[k for k, i in loc.items() if i == x]} first outside"
+                seen.add(x)
+
+
+@pytest.mark.parametrize("y", [0.5, 0.75])
+def test_a_point_inside_a_strip_stays_where_a_drop_would_leave_more_slivers(y):
+    """A point v an earlier step made inside a strip 100 by 1.5 snap caps (one input face, two roots), fanned to
+    its corners, with a face beyond each end. At y = 0.5 the fan has one face under 1 degree (0.57 degrees at A); the strip's best
+    triangulation has its smallest angle larger (0.86 degrees) but two such faces, so v stays (it was dropped
+    before the count was compared: after random strokes on the shared spot, seed 0, step 19, such drops left
+    three faces under 1 degree where two had been). At y = 0.75 both give two at 0.86 degrees, and v stays."""
+    cap = 1e-3
+    xy = {"A": (0.0, 0.0), "B": (100.0, 0.0), "C": (100.0, 1.5), "D": (0.0, 1.5), "v": (50.0, y),
+          "E": (110.0, 0.75), "F": (-10.0, 0.75)}
+    roots = [("A", "B", "C"), ("A", "C", "D"), ("B", "E", "C"), ("D", "F", "A")]
+    tris = [(("v", "A", "B"), 0), (("v", "B", "C"), 0), (("v", "C", "D"), 1), (("v", "D", "A"), 1),
+            (("B", "E", "C"), 2), (("D", "F", "A"), 3)]  # each corner keeps two faces after a drop
+    loc, rpos, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt = planar_local_mesh(
+        xy, roots, tris, cap, changed=range(len(roots)), nv=16, nf=16)
+    lv_glob[loc["v"]] = 100 + loc["v"]  # made by an earlier step
+    vertex_pos = np.zeros((200, 3))
+    for g, i in loc.items():
+        vertex_pos[lv_glob[i]] = lv_pos[i]
+    face_vert = np.array([[lv_glob[loc[g]] for g in t] for t in roots], np.int32)
+    thin = sum(reference_min_angle_sine(*lv_pos[lf_v[f]]) < kernels._SIN_1DEG for f in range(4))
+    assert thin == (1 if y == 0.5 else 2)
+    lip = (loc, rpos, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, vertex_pos,
+           face_vert, np.arange(len(roots), dtype=np.int32), np.zeros(len(roots), np.int32))
+    fa = drop_straight_points(cap, lip)
+    assert sorted(fa.tolist()) == list(range(len(tris)))
+
+
 # After random strokes on the shared bunny (2 mm gap): the gap's side runs from A to B; X, a point inside the
 # tissue, lies 0.1 snap caps from it, so the cap (A, B, X) has under 1 degree at A and B. Nothing lies across AB.
 SHAVE_XY = {"A": (0.0, 0.0), "B": (12.0, 0.0), "X": (5.0, 0.1), "C": (12.0, 6.0), "D": (0.0, 6.0)}

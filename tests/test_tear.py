@@ -437,8 +437,9 @@ def test_random_strokes_on_the_shared_models_tear_every_chord(name):
     on the bunny with seed 8, a long thin face kept beside the gap lost both neighbours and had the tissue's
     boundary on its third side, beyond the faces plan_step keeps; it is a shred now that such an edge is
     checked among all the faces queried. Each new vertex is first written inside its root. Faces under 1 degree
-    are not asked about here: random strokes over these meshes still leave some (9 on the bunny over ten seeds,
-    11 before points on an edge between two roots moved), which is the issue's open point."""
+    are not asked about here: random strokes over these meshes still leave some (2 on the bunny over ten seeds,
+    9 before points a step made on a straight lip could be dropped across two roots, 11 before points on an
+    edge between two roots moved), which is the issue's open point."""
     tm = trimesh.load(shared_model(name), process=False)
     pos, faces = np.asarray(tm.vertices, float), np.asarray(tm.faces)
     for seed in range(9):
@@ -727,15 +728,17 @@ def test_shared_models_tear_cleanly(name, x_frac, width):
     pos, faces, samples = shared_stroke(name, x_frac)
     # the input's corner positions as an attribute: interpolated with the faces' barycentric coordinates, they
     # must give the corners' positions back (Steiner points included, and the corners of faces rewired where a
-    # point was dropped off a straight lip, which may lie outside their root), and a vertex the step made lies
-    # in its root: its coordinates are in [0, 1]
+    # point was dropped off a straight lip, which may lie outside their root, corners the step made too), and a
+    # vertex the step made is first written in a face whose root it lies in: its coordinates there are in [0, 1]
     mesh, engine, records = tear(pos, faces, samples, width=width, corner_attr={"xyz": pos[faces]})
     live_faces = mesh.alive_faces()
     assert np.allclose(mesh.corner_attr["xyz"][live_faces], mesh.vertex_pos[mesh.face_vert[live_faces]],
                        rtol=0, atol=1e-12 * engine.tol.extent)
-    made = [r.face_bary[r.face_vert >= r.vertex_ids[0]] for r in records if len(r.vertex_ids)]
-    bary = np.concatenate(made)
-    assert bary.min() >= -1e-12 and bary.max() <= 1 + 1e-12
+    for i, r in enumerate(records):
+        for v in r.vertex_ids:
+            rows, corners = np.nonzero(r.face_vert == v)
+            first = r.face_bary[rows[0], corners[0]]
+            assert first.min() >= -1e-12 and first.max() <= 1 + 1e-12, f"step {i}: vertex {v} first at {first}"
     # At width 0.004 a face under 1 degree was left on either bunny until caps were split (see kernels.py): it
     # is cut from a face of 2 degrees an earlier step left beside the gap, a few snap caps from that face's long
     # edge, too narrow there for a point inside it to help.

@@ -2716,6 +2716,7 @@ def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, l
     ny = 0.0
     nz = 0.0
     q_old = 1.0
+    thin_old = 0  # the fan's faces under 1 degree
     for i in range(nf):
         pa = _pt(lv_pos, link[i])
         pb = _pt(lv_pos, link[i + 1])
@@ -2723,7 +2724,10 @@ def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, l
         nx += cr[0]
         ny += cr[1]
         nz += cr[2]
-        q_old = min(q_old, _sin_min_angle(pv, pa, pb))
+        q = _sin_min_angle(pv, pa, pb)
+        q_old = min(q_old, q)
+        if q < _SIN_OK:
+            thin_old += 1
     ln = np.sqrt(nx * nx + ny * ny + nz * nz)
     if ln <= 0.0:
         return False
@@ -2760,9 +2764,20 @@ def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, l
     q_new = _best_triangulation(px, py, m, tri, scratch_f[2:], scratch_i, scratch_i[m:])
     if q_new < min(q_old, _SIN_GOOD) or (closed and q_new <= q_old):
         return False
+    if q_new < _SIN_OK:
+        # a polygon around a sliver that no triangulation keeps above 1 degree: dropping v may raise the
+        # smallest angle and still leave more faces under 1 degree than its fan had
+        thin_new = 0
+        for k in range(m - 2):
+            if _sin_min_angle(_pt(lv_pos, link[tri[k, 0]]), _pt(lv_pos, link[tri[k, 1]]),
+                              _pt(lv_pos, link[tri[k, 2]])) < _SIN_OK:
+                thin_new += 1
+        if thin_new > thin_old:
+            return False
     nlf = cnt[1]
     if nlf + m - 2 > lf_v.shape[0]:
         return False
+    home = scratch_i[0]  # per polygon corner: a vertex this step made keeps a face it lies inside the root of
     if m == 3:
         # the one face left may not have no neighbour (a fragment the tear cut out stays as it is)
         attached = False
@@ -2796,25 +2811,26 @@ def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, l
                 after += 1
         if after < 2 and after < n:
             return False
+        # a vertex this step made must be first written in a face whose root it lies in (see _homes_first): its
+        # attributes, skin influences and particles come from its first written corner. It has a home if it
+        # keeps a face whose root holds every corner the step made (nothing then keeps the record from writing
+        # that face first)
+        home[i] = 0
         if lv_glob[x] < 0:
-            # a vertex this step made must keep a face the drops did not make: the record lists such faces first,
-            # and a new vertex's first face is the one whose root it is interpolated in (by the particle map)
-            kept = False
             for r in range(n):
                 f = fs[r]
-                if f < since:
-                    inside_fan = False
-                    for j in range(nf):
-                        if fan[j] == f:
-                            inside_fan = True
-                            break
-                    if not inside_fan:
-                        kept = True
+                inside_fan = False
+                for j in range(nf):
+                    if fan[j] == f:
+                        inside_fan = True
                         break
-            if not kept:
-                return False
-    # each new face takes the root (among the fan's) its corners lie least far outside of; corners this step
-    # made must lie in it
+                if not inside_fan and _holds_new(lf_v, lf_bary, lv_glob, f):
+                    home[i] = 1
+                    break
+    # each new face takes the root (among the fan's) its corners lie least far outside of, corners this step
+    # made too where each has a home (above); a face one of them would need as its home must hold them all.
+    # Within one input face, extrapolated coordinates give linear attributes exactly; bary_out limits them for
+    # renormalised ones
     bary = scratch_f[0, :3]  # px and py are done with
     troot = fs
     for k in range(m - 2):
@@ -2827,17 +2843,21 @@ def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, l
             pb = vertex_pos[face_vert[g, 1]]
             pc = vertex_pos[face_vert[g, 2]]
             worst = 0.0
+            homeless = False
+            new_out = False
             for e in range(3):
                 x = link[tri[k, e]]
                 if not _barycentric(lv_pos[x], pa, pb, pc, bary):
                     worst = np.inf
                     break
                 out = max(-bary[0], max(-bary[1], -bary[2]))
-                if lv_glob[x] < 0 and out > _BARY_IN:
-                    worst = np.inf
-                    break
+                if lv_glob[x] < 0:
+                    homeless = homeless or home[tri[k, e]] == 0
+                    new_out = new_out or out > _BARY_IN
                 out = max(out, max(bary[0], max(bary[1], bary[2])) - 1.0)
                 worst = max(worst, out)
+            if homeless and new_out:
+                worst = np.inf
             if worst < best_out:
                 best_out = worst
                 best_r = i
@@ -3701,6 +3721,15 @@ def _corner_outside(lf_bary, f, c):
 
 
 @njit(cache=True, nogil=True)
+def _holds_new(lf_v, lf_bary, lv_glob, f):
+    """Whether face f's root holds each of its corners that the step made."""
+    for c in range(3):
+        if lv_glob[lf_v[f, c]] < 0 and _corner_outside(lf_bary, f, c) > _BARY_IN:
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
 def _homes_first(lf_v, lf_bary, lv_glob, fs, n, nlv):
     """Order the faces to write, ``fs[:n]``, so that each vertex the step made is first written in a face whose
     root it lies inside: a new vertex's attributes, skin influences and particles come from its first written
@@ -3711,10 +3740,9 @@ def _homes_first(lf_v, lf_bary, lv_glob, fs, n, nlv):
     vertex outside every root it is written in). Nearly every step keeps its order."""
     late = False
     for i in range(n):
-        f = fs[i]
-        for c in range(3):
-            if lv_glob[lf_v[f, c]] < 0 and _corner_outside(lf_bary, f, c) > _BARY_IN:
-                late = True
+        if not _holds_new(lf_v, lf_bary, lv_glob, fs[i]):
+            late = True
+            break
     if not late:
         return
     written = np.zeros(nlv, np.bool_)
