@@ -1342,7 +1342,8 @@ def test_points_this_step_made_on_a_straight_lip_across_roots_are_dropped():
            face_vert, np.arange(len(roots), dtype=np.int32), np.zeros(len(roots), np.int32))
     fa = drop_straight_points(cap, lip)
     faces = {frozenset(lf_v[f].tolist()) for f in fa}
-    assert faces == {frozenset(loc[g] for g in t) for t in (("X", "p0", "p1"), ("X", "p1", "p5"), ("X", "p5", "p6"))}
+    left = (("X", "p0", "p1"), ("X", "p1", "p5"), ("X", "p5", "p6"))
+    assert faces == {frozenset(loc[g] for g in t) for t in left}
     assert min(reference_min_angle_sine(*lv_pos[lf_v[f]]) for f in fa) > np.sin(np.radians(5.0))
     assert sum(planar_area(lv_pos[lf_v[f]]) for f in fa) == pytest.approx(
         sum(planar_area(lv_pos[lf_v[f]]) for f in range(len(tris))), rel=1e-12)
