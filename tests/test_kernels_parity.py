@@ -1367,10 +1367,11 @@ def test_points_this_step_made_on_a_straight_lip_across_roots_are_dropped():
 @pytest.mark.parametrize("y", [0.5, 0.75])
 def test_a_point_inside_a_strip_stays_where_a_drop_would_leave_more_slivers(y):
     """A point v an earlier step made inside a strip 100 by 1.5 snap caps (one input face, two roots), fanned to
-    its corners, with a face beyond each end. At y = 0.5 the fan has one face under 1 degree (0.57 degrees at A); the strip's best
-    triangulation has its smallest angle larger (0.86 degrees) but two such faces, so v stays (it was dropped
-    before the count was compared: after random strokes on the shared spot, seed 0, step 19, such drops left
-    three faces under 1 degree where two had been). At y = 0.75 both give two at 0.86 degrees, and v stays."""
+    its corners, with a face beyond each end. At y = 0.5 the fan has one face under 1 degree (0.57 degrees at
+    A); the strip's best triangulation has its smallest angle larger (0.86 degrees) but two such faces, so v
+    stays (it was dropped before the count was compared: after random strokes on the shared spot, seed 0, step
+    19, such drops left three faces under 1 degree where two had been). At y = 0.75 both give two at 0.86
+    degrees, and v stays."""
     cap = 1e-3
     xy = {"A": (0.0, 0.0), "B": (100.0, 0.0), "C": (100.0, 1.5), "D": (0.0, 1.5), "v": (50.0, y),
           "E": (110.0, 0.75), "F": (-10.0, 0.75)}
