@@ -114,6 +114,19 @@ def _barycentric(p, a, b, c, out):
 
 
 @njit(cache=True, nogil=True)
+def _outside(b):
+    """How far barycentric coordinates b lie outside their triangle: the most negative one, negated (<= 0:
+    inside)."""
+    return max(-b[0], max(-b[1], -b[2]))
+
+
+@njit(cache=True, nogil=True)
+def _beyond(b):
+    """How far barycentric coordinates b lie outside [0, 1], on either side (<= 0: inside)."""
+    return max(_outside(b), max(b[0], max(b[1], b[2])) - 1.0)
+
+
+@njit(cache=True, nogil=True)
 def _point_segment_dist(p, a, b):
     ab0 = b[0] - a[0]
     ab1 = b[1] - a[1]
@@ -1970,7 +1983,7 @@ def _fix_apexes(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v,
                                     vertex_pos[face_vert[rt, 2]], bo):
                     ok = False
                     break
-                if max(-bo[0], max(-bo[1], -bo[2])) > bary_out or max(bo[0], max(bo[1], bo[2])) - 1.0 > bary_out:
+                if _beyond(bo) > bary_out:
                     ok = False
                     break
                 for k in range(3):
@@ -2850,12 +2863,10 @@ def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, l
                 if not _barycentric(lv_pos[x], pa, pb, pc, bary):
                     worst = np.inf
                     break
-                out = max(-bary[0], max(-bary[1], -bary[2]))
                 if lv_glob[x] < 0:
                     homeless = homeless or home[tri[k, e]] == 0
-                    new_out = new_out or out > _BARY_IN
-                out = max(out, max(bary[0], max(bary[1], bary[2])) - 1.0)
-                worst = max(worst, out)
+                    new_out = new_out or _outside(bary) > _BARY_IN
+                worst = max(worst, _beyond(bary))
             if homeless and new_out:
                 worst = np.inf
             if worst < best_out:
