@@ -2710,9 +2710,9 @@ def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, l
               scratch_f, scratch_i, tri, fs):
     """Drop local vertex v, whose fan ``fan[:nf]`` has the polygon ``link[:nf + 1]`` around it, when its faces
     come from one input face and lie in one plane, and the polygon's best triangulation has no smaller angle
-    than the fan (or none under 3 degrees). An open fan's v must lie on the straight line between the polygon's
-    ends; a closed fan's polygon ends where it began, and its triangulation must do better. Returns whether it
-    did."""
+    than the fan (or none under 3 degrees) and no more faces under 1 degree. An open fan's v must lie on the
+    straight line between the polygon's ends; a closed fan's polygon ends where it began, and its triangulation
+    must do better. Returns whether it did."""
     origin = face_origin[cand[lf_root[fan[0]]]]
     for i in range(1, nf):
         if face_origin[cand[lf_root[fan[i]]]] != origin:
@@ -2790,7 +2790,7 @@ def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, l
     nlf = cnt[1]
     if nlf + m - 2 > lf_v.shape[0]:
         return False
-    home = scratch_i[0]  # per polygon corner: a vertex this step made keeps a face it lies inside the root of
+    home = scratch_i[0]  # per polygon corner made by this step: whether it keeps a home (below)
     if m == 3:
         # the one face left may not have no neighbour (a fragment the tear cut out stays as it is)
         attached = False
