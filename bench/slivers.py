@@ -14,6 +14,10 @@ git, renamed ``lacero_base``, with its own numba cache under ``~/.cache/lacero/b
 state, a deep copy of the working tree's engine just before the step; the two counts are then compared step by
 step. The first run for a REV compiles its kernels (3-5 minutes on two cores).
 
+The JSON lists, under ``steps``, each step that wrote such a face or (with ``--base``) differs from REV's: its
+case, seed, ``sample`` (the index of its blade sample among the run's, from 0; each stroke's first sample tears
+nothing) and both counts. With ``--base``, the steps where this engine writes more are printed too.
+
 Writes bench/results/slivers.json; the last line of stdout is the same JSON object.
 """
 
@@ -108,12 +112,16 @@ def run(pos, faces, rng, width, base_engine=None) -> dict:
     """Six random strokes; the faces under 1 degree each step wrote (and REV's engine, from the same states)."""
     engine = TearEngine(TissueMesh(pos, faces), width=width)
     here = base = steps = differ = worse = 0
+    listed = []  # [sample index, faces written, by base]: the steps that wrote any, or differ from the base
     for stroke in random_blades(pos, rng):
         for tip, end in stroke:
+            nb = None
             if base_engine is not None:
                 other = transplant(engine, {})
                 nb = written_slivers(other.mesh, other.step(base_engine.BladeSample(tip, end, True)).record)
             n = written_slivers(engine.mesh, engine.step(BladeSample(tip, end, True)).record)
+            if n or (nb is not None and nb != n):
+                listed.append([steps, n, nb])
             here += n
             steps += 1
             if base_engine is not None:
@@ -124,7 +132,7 @@ def run(pos, faces, rng, width, base_engine=None) -> dict:
     out = {"steps": steps, "slivers_written": here}
     if base_engine is not None:
         out.update(base_slivers_written=base, steps_differing=differ, steps_worse=worse)
-    return out
+    return out, listed
 
 
 def main() -> int:
@@ -167,14 +175,17 @@ def main() -> int:
                     pass
             cases.append((name, width, seed, pos, faces, rng))
     rows = {}
+    listed = []
     for name, width, seed, pos, faces, rng in cases:
-        r = run(pos, faces, rng, width, base_engine)
-        row = rows.setdefault(f"{name} w={width:g}", {"runs": 0, "steps": 0, "slivers_written": 0})
+        r, at = run(pos, faces, rng, width, base_engine)
+        key = f"{name} w={width:g}"
+        row = rows.setdefault(key, {"runs": 0, "steps": 0, "slivers_written": 0})
         row["runs"] += 1
         for k, v in r.items():
             row[k] = row.get(k, 0) + v
+        listed += [{"case": key, "seed": seed, "sample": i, "written": n, "by_base": nb} for i, n, nb in at]
     total = {k: sum(row.get(k, 0) for row in rows.values()) for k in next(iter(rows.values()))}
-    res = {"bench": "slivers", "machine": mach, "base": sha, "cases": rows, "total": total,
+    res = {"bench": "slivers", "machine": mach, "base": sha, "cases": rows, "total": total, "steps": listed,
            "bench_seconds": round(time.perf_counter() - t0, 1)}
     head = ["case", "runs", "steps", "faces < 1 deg written"] + (["by base", "steps differing", "steps worse"]
                                                                  if sha else [])
@@ -185,6 +196,9 @@ def main() -> int:
         if sha:
             cells += [row["base_slivers_written"], row["steps_differing"], row["steps_worse"]]
         print("| " + " | ".join(str(c) for c in cells) + " |")
+    for e in listed:
+        if e["by_base"] is not None and e["written"] > e["by_base"]:
+            print(f"worse: {e['case']} seed {e['seed']} sample {e['sample']}: {e['written']} against {e['by_base']}")
     print(f"wrote {common.write_results('slivers', res)}")
     print(json.dumps(res, separators=(",", ":")))
     return 0
