@@ -39,7 +39,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "tests"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
-from meshcheck import min_angles_deg  # noqa: E402
+from meshcheck import sliver_count  # noqa: E402
 from test_tear import RANDOM_MESHES, random_blades  # noqa: E402
 
 from lacero_server.mesh.tissue import TissueMesh  # noqa: E402
@@ -103,9 +103,7 @@ def transplant(obj, memo: dict):
 
 
 def written_slivers(mesh, record) -> int:
-    if not len(record.face_ids):
-        return 0
-    return int((min_angles_deg(mesh.vertex_pos, record.face_vert) < 1.0).sum())
+    return sliver_count(mesh.vertex_pos, record.face_vert) if len(record.face_ids) else 0
 
 
 def run(pos, faces, rng, width, base_engine=None) -> dict:

@@ -2847,6 +2847,10 @@ def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, l
     bary = scratch_f[0, :3]  # px and py are done with
     troot = fs
     for k in range(m - 2):
+        homeless = False  # a corner of this face needs it as its home
+        for e in range(3):
+            if lv_glob[link[tri[k, e]]] < 0 and home[tri[k, e]] == 0:
+                homeless = True
         best_r = -1
         best_out = np.inf
         for i in range(nf):
@@ -2856,16 +2860,14 @@ def _try_drop(vertex_pos, face_vert, cand, face_origin, lv_pos, lv_glob, lf_v, l
             pb = vertex_pos[face_vert[g, 1]]
             pc = vertex_pos[face_vert[g, 2]]
             worst = 0.0
-            homeless = False
             new_out = False
             for e in range(3):
                 x = link[tri[k, e]]
                 if not _barycentric(lv_pos[x], pa, pb, pc, bary):
                     worst = np.inf
                     break
-                if lv_glob[x] < 0:
-                    homeless = homeless or home[tri[k, e]] == 0
-                    new_out = new_out or _outside(bary) > _BARY_IN
+                if lv_glob[x] < 0 and _outside(bary) > _BARY_IN:
+                    new_out = True
                 worst = max(worst, _beyond(bary))
             if homeless and new_out:
                 worst = np.inf
