@@ -121,18 +121,18 @@ def test_a_freed_slot_is_taken_again_before_a_fresh_one():
     assert mesh.reserve_faces(2, np.zeros(0, np.int32)).tolist() == [1, 3]
 
 
-def number_reference(out_vpos, out_fvert, out_froot, out_fbary, out_removed, out_lip_v, nnew, nout, nrem, nlip,
-                     base, face_vert, face_origin, face_ids):
-    """The engine's numbering of a plan, one obvious numpy expression per output."""
+def number_reference(out_fvert, out_froot, out_lip_v, base, face_vert, removed, face_origin, face_ids, nlip):
+    """The engine's numbering of a plan, one obvious numpy expression per output: (fv, froot, root_corners,
+    removed_corners, lip_slots)."""
     def slot(v):
         return np.where(v >= 0, v, base - v).astype(np.int32)
 
-    froot, removed = out_froot[:nout], out_removed[:nrem]
+    nout = len(face_ids)
+    froot = out_froot[:nout]
     origin = face_origin[froot]
     face_origin[face_ids] = origin
-    return (np.arange(base + 1, base + 1 + nnew, dtype=np.int32), out_vpos[:nnew].copy(), slot(out_fvert[:nout]),
-            froot.astype(np.int32), out_fbary[:nout].copy(), removed.astype(np.int32),
-            face_vert[froot].astype(np.int32), face_vert[removed].astype(np.int32), slot(out_lip_v[:nlip]))
+    return (slot(out_fvert[:nout]), froot.astype(np.int32), face_vert[froot].astype(np.int32),
+            face_vert[removed].astype(np.int32), slot(out_lip_v[:nlip]))
 
 
 @pytest.mark.parametrize("seed", range(5))
@@ -141,24 +141,22 @@ def test_compiled_numbering_matches_its_twin(seed):
 
     rng = np.random.default_rng(seed)
     face_vert = rng.integers(0, 500, (300, 3)).astype(np.int32)
-    nout, nrem, nnew, nlip, base = (int(rng.integers(0, 40)), int(rng.integers(0, 20)), int(rng.integers(0, 30)),
-                                    int(rng.integers(0, 30)), 499)
+    nout, nrem, nlip, base = (int(rng.integers(0, 40)), int(rng.integers(0, 20)), int(rng.integers(0, 30)), 499)
     cap = 64  # the buffers are longer than what the plan wrote, as the engine's are
-    out_vpos = rng.random((cap, 3))
     out_fvert = np.where(rng.random((cap, 3)) < 0.3, -rng.integers(1, 30, (cap, 3)),
                          rng.integers(0, 500, (cap, 3))).astype(np.int64)
     out_froot = rng.integers(0, 300, cap).astype(np.int64)
-    out_fbary = rng.random((cap, 3, 3))
-    out_removed = np.concatenate([rng.choice(300, nrem, replace=False), np.zeros(cap - nrem, int)]).astype(np.int64)
+    removed = rng.choice(300, nrem, replace=False).astype(np.int32)
     out_lip_v = np.where(rng.random(cap) < 0.5, -rng.integers(1, 30, cap), rng.integers(0, 500, cap)).astype(np.int64)
     # written faces go to slots that are also some faces' roots: each root's origin must be read before any write
     face_ids = rng.permutation(400)[:nout].astype(np.int32)
     face_origin = rng.integers(0, 300, 400).astype(np.int32)
     want_origin = face_origin.copy()
-    args = (out_vpos, out_fvert, out_froot, out_fbary, out_removed, out_lip_v, nnew, nout, nrem, nlip, base,
-            face_vert)
-    got = number_kernel(*args, face_origin, face_ids)
-    want = number_reference(*args, want_origin, face_ids)
+    # filled in place; garbage beforehand, so a row the kernel skipped would show
+    got = (np.full((nout, 3), -7, np.int32), np.full(nout, -7, np.int32), np.full((nout, 3), -7, np.int32),
+           np.full((nrem, 3), -7, np.int32), np.full(nlip, -7, np.int32))
+    number_kernel(out_fvert, out_froot, out_lip_v, base, face_vert, removed, face_origin, face_ids, *got)
+    want = number_reference(out_fvert, out_froot, out_lip_v, base, face_vert, removed, want_origin, face_ids, nlip)
     for g, w in zip(got, want):
         assert g.dtype == w.dtype and np.array_equal(g, w)
     assert np.array_equal(face_origin, want_origin)

@@ -235,14 +235,21 @@ class TearEngine:
         if nout == 0 and nrem == 0:
             return StepResult(ChangeRecord.empty(m.version), defects)
         base = m.vertex_count - 1  # the kernel numbers its k-th new vertex -k-1; it goes to slot base + 1 + k
-        fids = m.reserve_faces(nout, self._out_removed[:nrem])
+        removed = self._out_removed[:nrem].astype(np.int32)
+        fids = m.reserve_faces(nout, removed)
         if m.face_high + nout > len(self._origin):  # the slots may lie beyond the mesh's capacity until applied
             grown = np.arange(max(m.face_high + nout, m.face_capacity), dtype=np.int32)
             grown[: len(self._origin)] = self._origin
             self._origin = grown
-        vids, vpos, fv, froot, fbary, removed, root_corners, removed_corners, lip_slots = number_kernel(
-            self._out_vpos, self._out_fvert, self._out_froot, self._out_fbary, self._out_removed, self._out_lip_v,
-            nnew, nout, nrem, nlip, base, m.face_vert, self._origin, fids)
+        # the record's arrays are its own (it outlives the step's buffers); made here, since a kernel's
+        # returned arrays cost about 2 us each to box, and filled by number_kernel
+        vids = np.arange(base + 1, base + 1 + nnew, dtype=np.int32)
+        vpos = self._out_vpos[:nnew].copy()
+        fbary = self._out_fbary[:nout].copy()
+        fv, froot, root_corners = np.empty((nout, 3), np.int32), np.empty(nout, np.int32), np.empty((nout, 3), np.int32)
+        removed_corners, lip_slots = np.empty((nrem, 3), np.int32), np.empty(nlip, np.int32)
+        number_kernel(self._out_fvert, self._out_froot, self._out_lip_v, base, m.face_vert, removed, self._origin,
+                      fids, fv, froot, root_corners, removed_corners, lip_slots)
         record = ChangeRecord(m.version + 1, vids, vpos, removed, fids, fv, froot, fbary)
         m.apply(record)
         self.grid.insert(m.vertex_pos, m.face_vert, m.face_alive, fids)
@@ -313,23 +320,14 @@ def _slot(v, base):
 
 
 @njit(cache=True, nogil=True)
-def number_kernel(out_vpos, out_fvert, out_froot, out_fbary, out_removed, out_lip_v, nnew, nout, nrem, nlip, base,
-                  face_vert, face_origin, face_ids):
-    """The plan's output in the record's terms, in one pass, as arrays of their own: the new vertices' slots
-    and positions; the written faces' corners as vertex slots (see :func:`_slot`), roots and barycentric
-    coordinates; the removed faces; the corners the roots and the removed faces have now (before the record is
-    applied); the lip vertices' slots. Also enters the input face each written face was cut from in
-    ``face_origin`` at its slot ``face_ids`` (every root's entry is read before any is written)."""
-    vids = np.empty(nnew, np.int32)
-    vpos = np.empty((nnew, 3))
-    for i in range(nnew):
-        vids[i] = base + 1 + i
-        for k in range(3):
-            vpos[i, k] = out_vpos[i, k]
-    fv = np.empty((nout, 3), np.int32)
-    froot = np.empty(nout, np.int32)
-    fbary = np.empty((nout, 3, 3))
-    root_corners = np.empty((nout, 3), np.int32)
+def number_kernel(out_fvert, out_froot, out_lip_v, base, face_vert, removed, face_origin, face_ids, fv, froot,
+                  root_corners, removed_corners, lip_slots):
+    """The plan's output in the record's terms, in one pass, into the arrays ``fv`` .. ``lip_slots`` (their
+    lengths are the counts): the written faces' corners as vertex slots (see :func:`_slot`) and roots; the
+    corners the roots and the ``removed`` faces have now (before the record is applied); the lip vertices'
+    slots. Also enters the input face each written face was cut from in ``face_origin`` at its slot
+    ``face_ids`` (every root's entry is read before any is written)."""
+    nout = fv.shape[0]
     origin = np.empty(nout, np.int32)
     for i in range(nout):
         r = out_froot[i]
@@ -338,21 +336,13 @@ def number_kernel(out_vpos, out_fvert, out_froot, out_fbary, out_removed, out_li
         for k in range(3):
             fv[i, k] = _slot(out_fvert[i, k], base)
             root_corners[i, k] = face_vert[r, k]
-            for j in range(3):
-                fbary[i, k, j] = out_fbary[i, k, j]
     for i in range(nout):
         face_origin[face_ids[i]] = origin[i]
-    removed = np.empty(nrem, np.int32)
-    removed_corners = np.empty((nrem, 3), np.int32)
-    for i in range(nrem):
-        f = out_removed[i]
-        removed[i] = f
+    for i in range(removed.shape[0]):
         for k in range(3):
-            removed_corners[i, k] = face_vert[f, k]
-    lip_slots = np.empty(nlip, np.int32)
-    for i in range(nlip):
+            removed_corners[i, k] = face_vert[removed[i], k]
+    for i in range(lip_slots.shape[0]):
         lip_slots[i] = _slot(out_lip_v[i], base)
-    return vids, vpos, fv, froot, fbary, removed, root_corners, removed_corners, lip_slots
 
 
 def timed_steps(engine: TearEngine, samples) -> list[float]:
