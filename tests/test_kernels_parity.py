@@ -1218,16 +1218,24 @@ def straight_lip(cap, origins=None, lift=0.0, closed=False):
     roots.append(("P", "be", "Q"))
     tris.append((("P", "be", "Q"), len(roots) - 1))
     mesh = planar_local_mesh(xy, roots, tris, cap, changed=range(len(roots)), nv=24, nf=32)
-    loc, lv_pos, lv_glob = mesh[0], mesh[2], mesh[3]
+    loc, lv_glob = mesh[0], mesh[3]
     for g in LIP_CHAIN[1:-1]:
         lv_glob[loc[g]] = 100 + loc[g]
+    return with_roots(mesh, roots, origins)
+
+
+def with_roots(mesh, roots, origins=None):
+    """:func:`planar_local_mesh`'s output with what _drop_straight_points reads of the tissue: each local vertex
+    that has a slot (``lv_glob >= 0``) at that slot of vertex_pos, the roots as the candidate faces, and each
+    root's input face (``origins``, all 0 by default)."""
+    loc, lv_pos, lv_glob = mesh[0], mesh[2], mesh[3]
     vertex_pos = np.zeros((200, 3))
-    for g, i in loc.items():
-        vertex_pos[lv_glob[i]] = lv_pos[i]
+    for i in loc.values():
+        if lv_glob[i] >= 0:
+            vertex_pos[lv_glob[i]] = lv_pos[i]
     face_vert = np.array([[lv_glob[loc[g]] for g in t] for t in roots], np.int32)
-    cand = np.arange(len(roots), dtype=np.int32)
     face_origin = np.zeros(len(roots), np.int32) if origins is None else np.asarray(origins, np.int32)
-    return (*mesh, vertex_pos, face_vert, cand, face_origin)
+    return (*mesh, vertex_pos, face_vert, np.arange(len(roots), dtype=np.int32), face_origin)
 
 
 def drop_straight_points(cap, lip):
@@ -1327,20 +1335,13 @@ def test_points_this_step_made_on_a_straight_lip_across_roots_are_dropped():
     xy.update({f"p{j}": (40.0, 0.4 * y) for j, y in enumerate(FAN_YS)})
     roots = [("X", f"q{j}", f"q{j + 1}") for j in range(len(FAN_YS) - 1)]
     tris = [(("X", f"p{j}", f"p{j + 1}"), j) for j in range(len(FAN_YS) - 1)]
-    loc, rpos, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt = planar_local_mesh(
-        xy, roots, tris, cap, changed=range(len(roots)), nv=24, nf=24)
+    mesh = planar_local_mesh(xy, roots, tris, cap, changed=range(len(roots)), nv=24, nf=24)
+    loc, rpos, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt = mesh
     for j in range(len(FAN_YS)):
         lv_glob[loc[f"p{j}"]] = -1  # made by this step
     before = [reference_min_angle_sine(*lv_pos[lf_v[f]]) for f in range(len(tris))]
     assert min(before) < np.sin(np.radians(0.3))
-    vertex_pos = np.zeros((200, 3))
-    for g, i in loc.items():
-        if lv_glob[i] >= 0:
-            vertex_pos[lv_glob[i]] = lv_pos[i]
-    face_vert = np.array([[lv_glob[loc[g]] for g in t] for t in roots], np.int32)
-    lip = (loc, rpos, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, vertex_pos,
-           face_vert, np.arange(len(roots), dtype=np.int32), np.zeros(len(roots), np.int32))
-    fa = drop_straight_points(cap, lip)
+    fa = drop_straight_points(cap, with_roots(mesh, roots))
     faces = {frozenset(lf_v[f].tolist()) for f in fa}
     left = (("X", "p0", "p1"), ("X", "p1", "p5"), ("X", "p5", "p6"))
     assert faces == {frozenset(loc[g] for g in t) for t in left}
@@ -1378,18 +1379,12 @@ def test_a_point_inside_a_strip_stays_where_a_drop_would_leave_more_slivers(y):
     roots = [("A", "B", "C"), ("A", "C", "D"), ("B", "E", "C"), ("D", "F", "A")]
     tris = [(("v", "A", "B"), 0), (("v", "B", "C"), 0), (("v", "C", "D"), 1), (("v", "D", "A"), 1),
             (("B", "E", "C"), 2), (("D", "F", "A"), 3)]  # each corner keeps two faces after a drop
-    loc, rpos, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt = planar_local_mesh(
-        xy, roots, tris, cap, changed=range(len(roots)), nv=16, nf=16)
+    mesh = planar_local_mesh(xy, roots, tris, cap, changed=range(len(roots)), nv=16, nf=16)
+    loc, lv_pos, lv_glob, lf_v = mesh[0], mesh[2], mesh[3], mesh[4]
     lv_glob[loc["v"]] = 100 + loc["v"]  # made by an earlier step
-    vertex_pos = np.zeros((200, 3))
-    for g, i in loc.items():
-        vertex_pos[lv_glob[i]] = lv_pos[i]
-    face_vert = np.array([[lv_glob[loc[g]] for g in t] for t in roots], np.int32)
     thin = sum(reference_min_angle_sine(*lv_pos[lf_v[f]]) < kernels._SIN_1DEG for f in range(4))
     assert thin == (1 if y == 0.5 else 2)
-    lip = (loc, rpos, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt, vertex_pos,
-           face_vert, np.arange(len(roots), dtype=np.int32), np.zeros(len(roots), np.int32))
-    fa = drop_straight_points(cap, lip)
+    fa = drop_straight_points(cap, with_roots(mesh, roots))
     assert sorted(fa.tolist()) == list(range(len(tris)))
 
 
