@@ -163,7 +163,25 @@ def _empty_obj(path: Path):
     path.write_bytes(b"")
 
 
+def _flat_obj(path: Path):
+    path.write_text("v 0 0\nv 0.04 0\nv 0 0.04\nf 1 2 3\n")  # two coordinates per vertex
+
+
+def _ply_face_out_of_range(path: Path):
+    path.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+                    "property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
+                    "0 0 0\n0.04 0 0\n0 0.04 0\n3 0 1 7\n")
+
+
+def _tiny_obj(path: Path):
+    # squared edge lengths underflow to 0: the tear's tolerances and angle tests would be meaningless
+    path.write_text("v 0 0 0\nv 1e-200 0 0\nv 0 1e-200 0\nv 1e-200 1e-200 0\nf 1 2 4\nf 1 4 3\n")
+
+
 @pytest.mark.parametrize("name, make", [
+    ("flat.obj", _flat_obj),
+    ("index.ply", _ply_face_out_of_range),
+    ("tiny.obj", _tiny_obj),
     ("random.obj", _random_obj),
     ("garbage.ply", _garbage_ply),
     ("truncated.ply", _truncated_ply),
@@ -329,6 +347,75 @@ def test_gesture_huge_integer(capsys, tmp_path, outdir, slab_obj, where):
         pytest.fail("OverflowError escaped from the gesture reader")
 
 
+@pytest.mark.parametrize("extra, needle", [
+    ("[" * 5000 + "]" * 5000, "nested"),  # deeper than Python's JSON decoder recurses
+    ("1" * 5000, "digits"),  # more digits than Python converts to an int
+    ("1e400", "infinity"),  # NaN is refused anywhere on a line; so is a number beyond a float
+])
+def test_gesture_unknown_field_that_json_cannot_hold(capsys, tmp_path, outdir, slab_obj, extra, needle):
+    bad = json.dumps(sample(2, note=0)).replace('"note": 0', f'"note": {extra}')
+    g = write_gesture(tmp_path / "gesture.jsonl", [HEADER, sample(0), sample(1), bad, sample(4)])
+    line = assert_bad(capsys, ["tear", slab_obj, g], outdir, f"{g}:4:")
+    assert needle in line
+
+
+@pytest.mark.parametrize("separator", ["\u2028", "\u2029", "\u0085"])
+def test_unicode_line_breaks_inside_a_string_are_characters(capsys, tmp_path, outdir, slab_obj, separator):
+    """JSON allows these raw inside a string, and a JSON Lines line ends at a newline only: the sample with one
+    is read, and a bad line after it is reported under its own number."""
+    samples = stroke()
+    samples[3]["note"] = f"a{separator}b"
+
+    def lines():
+        return [HEADER, *samples[:3], json.dumps(samples[3], ensure_ascii=False), *samples[4:]]
+
+    g = write_gesture(tmp_path / "gesture.jsonl", lines())
+    assert separator in g.read_text(encoding="utf-8")
+    assert tear(slab_obj, g, outdir / "torn.obj") == 0
+    samples[6]["t"] = 0.0  # backwards, on line 8
+    g = write_gesture(tmp_path / "gesture.jsonl", lines())
+    (outdir / "torn.obj").unlink()
+    assert_bad(capsys, ["tear", slab_obj, g], outdir, f"{g}:8:", "backwards")
+
+
+def test_gesture_with_crlf_or_cr_line_ends(tmp_path, outdir, slab_obj):
+    text = "".join(json.dumps(x) + "\n" for x in [HEADER, *stroke()])
+    for i, end in enumerate(["\r\n", "\r"]):
+        g = tmp_path / f"gesture{i}.jsonl"
+        g.write_bytes(text.replace("\n", end).encode())
+        report = outdir / f"report{i}.json"
+        assert tear(slab_obj, g, outdir / f"torn{i}.obj", report) == 0
+        assert json.loads(report.read_text())["steps"] == expected_steps(stroke())
+
+
+def test_gesture_from_a_device_is_refused(capsys, outdir, slab_obj):
+    """A device is no gesture file: /dev/zero would be read until memory runs out (this test names /dev/null,
+    which ends at once, so that a reader that tries it fails here instead of eating the machine)."""
+    line = assert_bad(capsys, ["tear", slab_obj, "/dev/null"], outdir, "/dev/null")
+    assert "device" in line
+
+
+def test_gesture_from_a_pipe_is_read(tmp_path, outdir, slab_obj):
+    """A shell's ``<(...)`` hands the command a pipe: it is read to its end."""
+    import os
+    import threading
+
+    text = "".join(json.dumps(x) + "\n" for x in [HEADER, *stroke()]).encode()
+    r, w = os.pipe()
+
+    def feed():
+        with os.fdopen(w, "wb") as fh:
+            fh.write(text)
+
+    threading.Thread(target=feed).start()
+    try:
+        report = outdir / "report.json"
+        assert tear(slab_obj, f"/dev/fd/{r}", outdir / "torn.obj", report) == 0
+    finally:
+        os.close(r)
+    assert json.loads(report.read_text())["steps"] == expected_steps(stroke())
+
+
 # -- 7, 9. bad --width / --open ----------------------------------------------------------------------------
 
 @pytest.mark.parametrize("option, value", [
@@ -346,7 +433,7 @@ def test_negative_width_as_separate_argument(capsys, outdir, slab_obj, good_gest
     assert_bad(capsys, ["tear", slab_obj, good_gesture, "--open", "-1"], outdir, "--open", ">= 0")
 
 
-@pytest.mark.parametrize("name", ["torn.txt", "torn"])
+@pytest.mark.parametrize("name", ["torn.txt", "torn", "torn.gltf"])  # a .gltf would be several files
 def test_unsupported_out_suffix(capsys, outdir, slab_obj, good_gesture, name):
     out = outdir / name
     capsys.readouterr()
@@ -379,6 +466,27 @@ def test_output_path_is_a_directory(capsys, tmp_path, slab_obj, good_gesture, wh
     err = capsys.readouterr().err.splitlines()
     assert code == 2 and len(err) == 1
     assert sorted(p.name for p in folder.iterdir()) == [out.name if which == "out" else report.name]
+
+
+def test_report_and_out_the_same_file(capsys, outdir, slab_obj, good_gesture):
+    out = outdir / "torn.obj"
+    capsys.readouterr()
+    assert call(["tear", slab_obj, good_gesture, "--out", out, "--report", out]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and "same file" in err[0]
+    assert list(outdir.iterdir()) == []
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs /proc, a folder no file can be made in")
+def test_a_report_that_cannot_be_written_leaves_no_mesh(capsys, outdir, slab_obj, good_gesture):
+    """The mesh and the report appear together or not at all: a report the folder refuses (/proc takes no new
+    file, even from root) leaves no OUT behind, and one line says which file could not be written."""
+    report = Path("/proc") / "lacero-report.json"
+    capsys.readouterr()
+    assert call(["tear", slab_obj, good_gesture, "--out", outdir / "torn.obj", "--report", report]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and str(report) in err[0] and "cannot write" in err[0]
+    assert list(outdir.iterdir()) == []
 
 
 # -- 10. a valid run ---------------------------------------------------------------------------------------

@@ -299,6 +299,26 @@ def test_a_skinned_model_is_written_as_glb(tmp_path, capsys):
     assert not list(tmp_path.glob("x.*"))
 
 
+@pytest.mark.parametrize("break_it, needle", [
+    (lambda g: g.skins[0].joints.append(99), "IndexError"),  # a joint that is no node
+    (lambda g: setattr(g.nodes[next(i for i, n in enumerate(g.nodes) if n.skin is not None)], "scale",
+                       [0.0, 0.0, 0.0]), "Singular"),  # the mesh node flattened to nothing
+])
+def test_a_broken_skinned_glb_gets_one_line_naming_it(tmp_path, capsys, break_it, needle):
+    from lacero_server.cli import main
+
+    g = pygltflib.GLTF2().load(str(shared_model("rigged/RiggedSimple.glb")))
+    break_it(g)
+    bad = tmp_path / "broken.glb"
+    g.save_binary(str(bad))
+    out = tmp_path / "torn.glb"
+    capsys.readouterr()
+    assert main(["tear", str(bad), str(_cut(tmp_path, **CUTS["RiggedSimple.glb"])), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and str(bad) in err[0] and needle in err[0], err
+    assert not out.exists()
+
+
 def test_a_gltf_with_its_buffer_in_a_bin_file_reads_and_tears_like_the_glb(tmp_path):
     from lacero_server.cli import main
 

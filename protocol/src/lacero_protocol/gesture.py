@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import json
 import math
+import stat
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -83,12 +85,25 @@ def _finite_vector(value, n: int, what: str, where: str) -> tuple[float, ...]:
 
 
 def _parse_json(text: str, where: str):
+    def no_constant(c):  # NaN and Infinity are not JSON: rejected, not let through as floats
+        raise GestureError(f"{where}: {c} is not a valid number")
+
+    def finite_float(literal):  # nor is a number beyond float range, such as 1e400, anywhere on the line
+        value = float(literal)
+        if not math.isfinite(value):
+            raise GestureError(f"{where}: {literal[:20]} is beyond a 64-bit float (it would be infinity)")
+        return value
+
     try:
-        # NaN and Infinity are not JSON; reject them here instead of letting them through as floats
-        return json.loads(text, parse_constant=lambda c: (_ for _ in ()).throw(
-            GestureError(f"{where}: {c} is not a valid number")))
+        return json.loads(text, parse_constant=no_constant, parse_float=finite_float)
+    except GestureError:
+        raise
     except json.JSONDecodeError as exc:
         raise GestureError(f"{where}: not valid JSON ({exc.msg} at column {exc.colno})") from None
+    except ValueError:  # an integer of more digits than Python converts
+        raise GestureError(f"{where}: a number has more than {sys.get_int_max_str_digits()} digits") from None
+    except RecursionError:
+        raise GestureError(f"{where}: not valid JSON (nested too deeply)") from None
 
 
 def parse_header(obj, where: str) -> ToolSpec:
@@ -153,7 +168,11 @@ def loads(text: str, name: str = "<gesture>") -> Gesture:
     header = None
     samples: list[GestureSample] = []
     last_t = None
-    for lineno, line in enumerate(text.splitlines(), start=1):
+    # a line ends at "\n", "\r\n" or a lone "\r" (JSON has neither raw in a string), and only there:
+    # str.splitlines would also break at U+2028, U+0085, form feeds and the like, which JSON allows inside
+    # strings, and number the lines after them wrongly
+    lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
+    for lineno, line in enumerate(lines, start=1):
         if not line.strip():
             continue
         where = f"{name}:{lineno}"
@@ -172,13 +191,21 @@ def loads(text: str, name: str = "<gesture>") -> Gesture:
 
 
 def load(path: str | Path) -> Gesture:
+    """Read a gesture file (a regular file, or a pipe such as a shell's ``<(...)``; not a device)."""
+    if str(path) == "":
+        raise GestureError("the gesture file's path is empty")
     path = Path(path)
     try:
+        mode = path.stat().st_mode
+        if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) or stat.S_ISSOCK(mode):
+            raise GestureError(f"{path}: cannot read gesture file (a device or socket, not a file)")
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise GestureError(f"{path}: cannot read gesture file ({exc.strerror})") from None
     except UnicodeDecodeError:
         raise GestureError(f"{path}: gesture file is not UTF-8 text") from None
+    except MemoryError:
+        raise GestureError(f"{path}: gesture file is too large to read") from None
     return loads(text, str(path))
 
 

@@ -17,10 +17,12 @@ written.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import sys
 import time
+import warnings
 from pathlib import Path
 
 from lacero_protocol.cli_args import EXIT_BAD_INPUT, OneLineParser, finite_number
@@ -72,6 +74,23 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _fail(command: str, exc: Exception) -> int:
+    """Print ``exc`` as the one line bad input gets (a library's message may hold line breaks)."""
+    text = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+    if isinstance(exc, OSError):
+        text = f"{exc.filename}: cannot write ({text})" if exc.filename else f"cannot write ({text})"
+    print(f"lacero-server {command}: {' '.join(text.split())}", file=sys.stderr)
+    return EXIT_BAD_INPUT
+
+
+@contextlib.contextmanager
+def _quiet():
+    """No library warnings while a file is read: a bad file gets its one line, not their lines before it."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        yield
+
+
 def _check_out(path: Path, what: str) -> None:
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
@@ -83,40 +102,47 @@ def _check_out(path: Path, what: str) -> None:
 def cmd_tear(args) -> int:
     from lacero_protocol.gesture import GestureError, load
 
-    from .mesh.io import MeshError, load_mesh, save_mesh, write_atomic
+    from .mesh.io import MeshError, encode_mesh, load_mesh, write_all_atomic
     from .offline import tear_gesture
-    from .skin.glbio import load_skinned, save_skinned, skinned_document
+    from .skin.glbio import encode_skinned, load_skinned, skinned_document
     from .tear.warmup import freeze_loaded, warm_up
 
     try:
         suffix = args.out.suffix.lower().lstrip(".")
-        if suffix not in ("obj", "ply", "stl", "off", "glb", "gltf"):
+        if suffix not in ("obj", "ply", "stl", "off", "glb"):
             raise ValueError(f"{args.out}: unsupported output format {args.out.suffix!r} "
                              "(use .obj, .ply, .stl, .off or .glb)")
         _check_out(args.out, "--out")
         if args.report is not None:
             _check_out(args.report, "--report")
+            if args.report.resolve() == args.out.resolve():
+                raise ValueError(f"{args.report}: --report names the same file as --out")
         gesture = load(args.gesture)
         if gesture.tool.kind != "scalpel":
             raise GestureError(f"{args.gesture}:1: offline tearing needs a scalpel gesture, "
                                f"got tool kind {gesture.tool.kind!r}")
-        document = skinned_document(args.mesh)
-        skinned = document is not None
-        if skinned and suffix != "glb":
-            raise ValueError(f"{args.out}: {args.mesh} is a skinned model, which is written as .glb")
-        loaded = load_skinned(args.mesh, document) if skinned else load_mesh(args.mesh)
+        with _quiet():
+            document = skinned_document(args.mesh)
+            skinned = document is not None
+            if skinned and suffix != "glb":
+                raise ValueError(f"{args.out}: {args.mesh} is a skinned model, which is written as .glb")
+            loaded = load_skinned(args.mesh, document) if skinned else load_mesh(args.mesh)
     except (GestureError, MeshError, ValueError) as exc:
-        print(f"lacero-server tear: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return _fail("tear", exc)
     cold = warm_up()
     freeze_loaded()
     _, report = tear_gesture(loaded.mesh, gesture, args.width, args.open, cold_start_ms=cold)
     report["mesh"] = str(args.mesh)
     report["gesture"] = str(args.gesture)
     report["skinned"] = skinned
-    (save_skinned if skinned else save_mesh)(loaded, loaded.mesh, args.out)
-    if args.report is not None:
-        write_atomic(args.report, (json.dumps(report, indent=1) + "\n").encode())
+    # the mesh and the report appear together or not at all
+    try:
+        files = [(args.out, (encode_skinned if skinned else encode_mesh)(loaded, loaded.mesh, args.out))]
+        if args.report is not None:
+            files.append((args.report, (json.dumps(report, indent=1) + "\n").encode()))
+        write_all_atomic(files)
+    except (MeshError, OSError) as exc:
+        return _fail("tear", exc)
     print(f"torn {args.mesh}: {report['steps']} steps, p50 {report['p50_ms']:.3f} ms, "
           f"p99 {report['p99_ms']:.3f} ms; {report['faces_in']} -> {report['faces_out']} faces; "
           f"wrote {args.out}")
@@ -134,10 +160,10 @@ def cmd_particles(args) -> int:
             raise ValueError(f"--repeat must be at least 5, got {args.repeat}")
         if args.out is not None:
             _check_out(args.out, "--out")
-        mesh = load_mesh(args.mesh).mesh
+        with _quiet():
+            mesh = load_mesh(args.mesh).mesh
     except (MeshError, ValueError) as exc:
-        print(f"lacero-server particles: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return _fail("particles", exc)
     n = mesh.vertex_count
     pos = np.ascontiguousarray(mesh.vertex_pos[:n])
     use = referenced_vertices(mesh.face_vert, mesh.face_alive, n) > 0
@@ -155,7 +181,10 @@ def cmd_particles(args) -> int:
                "warm_up_ms": round(warm_ms, 1), "members_min": int(counts.min()), "members_max": int(counts.max()),
                "memberships_per_vertex": round(float(dec.vm_n[use].mean()), 3)}
     if args.out is not None:
-        write_atomic(args.out, json.dumps(dec.to_json()).encode())
+        try:
+            write_atomic(args.out, json.dumps(dec.to_json()).encode())
+        except OSError as exc:
+            return _fail("particles", exc)
         summary["out"] = str(args.out)
     if args.json:
         print(json.dumps(summary))
@@ -254,6 +283,8 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if not args.verbose:  # trimesh logs what it does to a file ("triangulating faces") at INFO
+        logging.getLogger("trimesh").setLevel(logging.WARNING)
     if args.command == "tear":
         return cmd_tear(args)
     if args.command == "demo":

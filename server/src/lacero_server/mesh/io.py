@@ -87,6 +87,44 @@ def load_mesh(path: str | Path) -> LoadedMesh:
         raise MeshError(f"{path}: cannot read mesh (not a valid {path.suffix or 'mesh'} file)") from None
     except Exception as exc:  # trimesh raises many kinds for unreadable input
         raise MeshError(f"{path}: cannot read mesh ({type(exc).__name__}: {exc})") from None
+    try:
+        return _loaded_mesh(path, loaded)
+    except MeshError:
+        raise
+    except Exception as exc:  # numpy and trimesh on malformed data that read without an error
+        raise MeshError(f"{path}: cannot use mesh ({type(exc).__name__}: {exc})") from None
+
+
+#: the sizes (largest extent, in the file's units) a mesh may have: squares and cubes of its edge lengths, which
+#: the tear's angle tests take, stay normal floats well inside this window
+MIN_EXTENT, MAX_EXTENT = 1e-30, 1e30
+
+
+def check_positions(path, pos: np.ndarray) -> None:
+    """Positions a tissue can be made of: finite, and of a size inside [MIN_EXTENT, MAX_EXTENT]."""
+    if not np.isfinite(pos).all():
+        raise MeshError(f"{path}: vertex positions contain NaN or infinity")
+    ext = float((pos.max(axis=0) - pos.min(axis=0)).max())
+    if not ext > 0:
+        raise MeshError(f"{path}: the mesh has zero size")
+    far = float(np.abs(pos).max())
+    if ext < MIN_EXTENT or far > MAX_EXTENT:
+        raise MeshError(f"{path}: the mesh's size ({ext:.3g} across, {far:.3g} from the origin) is outside what "
+                        f"the tear handles ({MIN_EXTENT:g} to {MAX_EXTENT:g} of the file's units): scale it")
+
+
+def check_faces(path, faces: np.ndarray, nverts: int) -> None:
+    """Faces are triangles of vertices the file has."""
+    if faces.size and (faces.ndim != 2 or faces.shape[1] != 3):
+        raise MeshError(f"{path}: faces must be triangles, got an array of shape {faces.shape}")
+    if len(faces) and (faces.min() < 0 or faces.max() >= nverts):
+        bad = int(faces.max() if faces.max() >= nverts else faces.min())
+        raise MeshError(f"{path}: a face refers to vertex {bad}, but the mesh has {nverts} vertices")
+
+
+def _loaded_mesh(path: Path, loaded) -> LoadedMesh:
+    import trimesh
+
     scene = None
     parts = []
     if isinstance(loaded, trimesh.Scene):
@@ -110,7 +148,11 @@ def load_mesh(path: str | Path) -> LoadedMesh:
     all_pos, all_faces, all_attrs = [], [], []
     offset = 0
     for i, (_, _, transform, tm) in enumerate(meshes):
-        pos = trimesh.transform_points(np.asarray(tm.vertices, np.float64), transform)
+        vertices = np.asarray(tm.vertices, np.float64)
+        if vertices.ndim != 2 or vertices.shape[1] != 3:
+            raise MeshError(f"{path}: vertices must have 3 coordinates, got an array of shape {vertices.shape}")
+        check_faces(path, np.asarray(tm.faces), len(vertices))
+        pos = trimesh.transform_points(vertices, transform)
         attrs = _corner_attributes(tm)
         if "normal" in attrs:
             rot = transform[:3, :3]
@@ -126,8 +168,7 @@ def load_mesh(path: str | Path) -> LoadedMesh:
     faces = np.concatenate(all_faces)
     if len(faces) == 0 or len(pos) == 0:
         raise MeshError(f"{path}: the mesh is empty")
-    if not np.isfinite(pos).all():
-        raise MeshError(f"{path}: vertex positions contain NaN or infinity")
+    check_positions(path, pos)
     names = set(all_attrs[0])
     for a in all_attrs[1:]:
         names &= set(a)
@@ -139,9 +180,6 @@ def load_mesh(path: str | Path) -> LoadedMesh:
     if degenerate.any():
         wfaces = wfaces[~degenerate]
         corner = {k: v[~degenerate] for k, v in corner.items()}
-    ext = (wpos.max(axis=0) - wpos.min(axis=0)).max()
-    if not ext > 0:
-        raise MeshError(f"{path}: the mesh has zero size")
     return LoadedMesh(TissueMesh(wpos, wfaces, corner), path, scene, parts)
 
 
@@ -180,6 +218,11 @@ def _to_trimesh(pos, faces, attrs, like: trimesh.Trimesh | None):
 def save_mesh(loaded: LoadedMesh, mesh: TissueMesh, out: str | Path) -> None:
     """Write ``mesh`` (torn from ``loaded``) to ``out`` in the format of its suffix, atomically: either the
     whole file appears or nothing does."""
+    write_atomic(out, encode_mesh(loaded, mesh, out))
+
+
+def encode_mesh(loaded: LoadedMesh, mesh: TissueMesh, out: str | Path) -> bytes:
+    """The bytes of ``mesh`` (torn from ``loaded``) as a file in the format of ``out``'s suffix."""
     import trimesh
 
     out = Path(out)
@@ -204,21 +247,44 @@ def save_mesh(loaded: LoadedMesh, mesh: TissueMesh, out: str | Path) -> None:
         data = scene.export(file_type=out.suffix.lstrip(".").lower())
     if isinstance(data, str):
         data = data.encode("utf-8")
-    write_atomic(out, data)
+    if not isinstance(data, bytes):
+        raise MeshError(f"{out}: {out.suffix} is not written as one file (use .obj, .ply, .stl, .off or .glb)")
+    return data
 
 
 def write_atomic(out: Path, data: bytes) -> None:
-    out = Path(out)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", dir=str(out.parent) if str(out.parent) else ".")
+    """Write ``data`` to ``out``: either the whole file appears or nothing does."""
+    write_all_atomic([(out, data)])
+
+
+def write_all_atomic(files) -> None:
+    """Write each (path, bytes) of ``files``, all or none: each goes to a temporary file beside its target, and
+    only once all are written are they renamed into place. An OSError names the target, not the temporary."""
+    written = []
+    target = None
     try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.chmod(tmp, 0o644)  # an ordinary file, not mkstemp's private 0600
-        os.replace(tmp, out)
+        for out, data in files:
+            target = Path(out)
+            fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", dir=str(target.parent) or ".")
+            written.append(tmp)
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(data)
+            os.chmod(tmp, 0o644)  # an ordinary file, not mkstemp's private 0600
+        for (out, _), tmp in zip(files, written):
+            target = Path(out)
+            os.replace(tmp, out)
+    except OSError as exc:
+        _remove(written)
+        raise OSError(exc.errno, exc.strerror, str(target)) from None
     except BaseException:
+        _remove(written)
+        raise
+
+
+def _remove(paths) -> None:
+    for tmp in paths:
         if os.path.exists(tmp):
             os.unlink(tmp)
-        raise
 
 
 def save_mesh_arrays(mesh: TissueMesh, out: str | Path) -> None:

@@ -15,14 +15,12 @@ written back untouched. JOINTS_0 is written as unsigned shorts, WEIGHTS_0 as flo
 from __future__ import annotations
 
 import copy
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from ..mesh.io import PART, MeshError, _unweld, weld
+from ..mesh.io import PART, MeshError, _unweld, check_faces, check_positions, weld, write_atomic
 from ..mesh.tissue import SKIN_JOINTS, SKIN_WEIGHTS, TissueMesh
 from .gltf import SkinnedModel, has_skin, load_gltf, read_document
 from .pose import Skeleton
@@ -58,6 +56,15 @@ def skinned_document(path: str | Path):
 
 def load_skinned(path: str | Path, document=None) -> LoadedSkinned:
     """A skinned file as a TissueMesh in the world frame (``document``: the file already parsed)."""
+    try:
+        return _load_skinned(path, document)
+    except MeshError:
+        raise
+    except Exception as exc:  # numpy and pygltflib on malformed data (a joint that is no node, a VEC2 position)
+        raise MeshError(f"{path}: cannot use skinned model ({type(exc).__name__}: {exc})") from None
+
+
+def _load_skinned(path, document) -> LoadedSkinned:
     model = load_gltf(path, document)
     sk = Skeleton(model)
     sk.pose(None, 0.0)
@@ -71,6 +78,8 @@ def load_skinned(path: str | Path, document=None) -> LoadedSkinned:
     if "normal" in model.corner:
         n = model.corner["normal"] @ np.linalg.inv(w[:3, :3])
         corner["normal"] = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-300)
+    check_positions(path, pos)
+    check_faces(path, np.asarray(faces), len(pos))
     wpos, wfaces = weld(pos, faces)
     bad = (wfaces[:, 0] == wfaces[:, 1]) | (wfaces[:, 1] == wfaces[:, 2]) | (wfaces[:, 0] == wfaces[:, 2])
     if bad.all():
@@ -99,7 +108,13 @@ def _blob_and_views(gltf, path: Path):
 
 
 def save_skinned(loaded: LoadedSkinned, mesh: TissueMesh, out: str | Path) -> None:
-    """Write the torn skinned mesh as a glb with everything else the input had (see the module docstring)."""
+    """Write the torn skinned mesh as a glb with everything else the input had (see the module docstring),
+    atomically: either the whole file appears or nothing does."""
+    write_atomic(out, encode_skinned(loaded, mesh, out))
+
+
+def encode_skinned(loaded: LoadedSkinned, mesh: TissueMesh, out: str | Path) -> bytes:
+    """The bytes of the torn skinned mesh as a glb (``out``: where it goes, for the messages)."""
     import pygltflib
 
     out = Path(out)
@@ -162,13 +177,4 @@ def save_skinned(loaded: LoadedSkinned, mesh: TissueMesh, out: str | Path) -> No
     src.primitives = prims
     gltf.buffers = [pygltflib.Buffer(byteLength=len(blob))]
     gltf.set_binary_blob(bytes(blob))
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".glb", dir=str(out.parent) if str(out.parent) else ".")
-    os.close(fd)
-    try:
-        gltf.save_binary(tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, out)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    return b"".join(gltf.save_to_bytes())
