@@ -75,10 +75,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _fail(command: str, exc: Exception) -> int:
-    """Print ``exc`` as the one line bad input gets (a library's message may hold line breaks)."""
-    text = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+    """Print ``exc`` as the one line bad input gets (a library's message may hold line breaks); an OSError is
+    a file that could not be written."""
+    text = str(exc)
     if isinstance(exc, OSError):
-        text = f"{exc.filename}: cannot write ({text})" if exc.filename else f"cannot write ({text})"
+        text = f"{exc.filename or 'output'}: cannot write ({exc.strerror or exc})"
     print(f"lacero-server {command}: {' '.join(text.split())}", file=sys.stderr)
     return EXIT_BAD_INPUT
 
