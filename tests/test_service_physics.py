@@ -19,7 +19,7 @@ from lacero_server.tear.warmup import warm_up
 from lacero_sim import gestures
 from lacero_sim.client import ServerError
 from lacero_sim.replay import Replayer, replay
-from service_util import (BLADE, assert_mirror_equals_server, client_session, collect_deltas, drain_to,
+from service_util import (BLADE, UPRIGHT, assert_mirror_equals_server, client_session, collect_deltas, drain_to,
                           lacero_client, pose, raw_error, running_server, stroke, wait_for, wait_idle)
 
 
@@ -226,6 +226,37 @@ def test_collider_cap(tmp_path):
         assert c.control("get_physics").colliders == cap
 
 
+def test_colliders_and_probes_larger_than_the_limit_are_refused_and_large_ones_keep_the_session_serving(tmp_path):
+    """A radius of 1e308 put every vertex at infinity (frames and snapshots that no client could decode), and one
+    of 1000 m stretched the faces beyond the tear's grid, whose rebuild then failed on every step: the session
+    sent no frame and answered no control. Radii over ten tissue sizes are refused now (nothing changes), and
+    the grid takes coarser cells for faces stretched however far."""
+    with running_server(tmp_path) as (srv, ep), client_session(ep) as z, lacero_client(z, "big", "hs") as c:
+        c.join(None, 0.0, BLADE, wait=10.0)
+        session = srv.sessions["big"]
+        before = c.control("get_physics")
+        for radius in (1e308, 1000.0):
+            err = pytest.raises(ServerError, c.control, "place_collider", name="big", centre=(0.0, 0.0, 0.0),
+                                radius=radius).value.error
+            assert err.code == "bad_physics" and "tissue sizes" in err.message
+            assert c.control("get_physics") == before
+            got = []
+            session.submit(lambda: got.append(session.handle_pose(
+                Pose("hs", 1, 1.0, "probe", (0.0, 0.0, 0.0), UPRIGHT, True, radius))))
+            wait_for(lambda: got, 10, "the probe pose handled")
+            assert got[0] is not None and got[0].code == "bad_pose" and "radius" in got[0].message
+        # eight tissue sizes (1 m) is allowed: it flings the tissue a metre away, and the session goes on
+        c.control("place_collider", name="big", centre=(0.0, 0.0, 0.0), radius=1.0)
+        wait_for(lambda: float(np.abs(session.mesh.vertex_pos[: session.mesh.vertex_count]).max()) > 0.5, 15,
+                 "the tissue pushed out")
+        done = []
+        session.submit(lambda: done.append(session._rebuild_grid()))  # what a tear after such a push does first
+        wait_for(lambda: done, 10, "the grid rebuilt")
+        assert np.isfinite(c.snapshot().positions).all()
+        c.control("remove_collider", name="big")
+        assert c.control("get_physics").colliders == 0
+
+
 # -- physics controls -----------------------------------------------------------------------------------------------
 
 
@@ -262,9 +293,23 @@ def test_join_with_a_particle_range_and_a_bad_one(tmp_path):
     with running_server(tmp_path) as (srv, ep), client_session(ep) as z, lacero_client(z, "fine", "hs") as c:
         c.join(None, 0.0, BLADE, wait=10.0, d=0.01)
         assert c.control("get_physics").d == 0.01
-        with lacero_client(z, "nope", "hs") as bad:
-            err = pytest.raises(ServerError, bad.join, None, 0.0, BLADE, wait=5.0, d=-1.0).value.error
-            assert err.code == "bad_physics" and "nope" not in srv.sessions
+        # 1e-160 m: finite and > 0, but the decomposition's cells numbered beyond any integer (a ZeroDivisionError
+        # and an "internal" error on join; through set_physics, no reply and a d stored that nothing used)
+        for d, sid in ((-1.0, "nope"), (1e-160, "tiny")):
+            with lacero_client(z, sid, "hs") as bad:
+                err = pytest.raises(ServerError, bad.join, None, 0.0, BLADE, wait=5.0, d=d).value.error
+                assert err.code == "bad_physics" and sid not in srv.sessions
+        before = c.control("get_physics")
+        err = pytest.raises(ServerError, c.control, "set_physics", d=1e-170).value.error
+        assert err.code == "bad_physics" and "too small" in err.message
+        assert c.control("get_physics") == before
+
+
+def test_a_mesh_name_too_long_for_the_file_system_is_a_bad_mesh(tmp_path):
+    with running_server(tmp_path) as (srv, ep), client_session(ep) as z, lacero_client(z, "long", "hs") as c:
+        name = str(tmp_path / ("x" * 300 + ".obj"))  # inside the mesh root; one name over the 255 bytes allowed
+        err = pytest.raises(ServerError, c.join, name, 0.0, BLADE, wait=5.0).value.error
+        assert err.code == "bad_mesh" and "long" not in srv.sessions
 
 
 def test_particles_reply(tmp_path):

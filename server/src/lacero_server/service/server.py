@@ -26,7 +26,8 @@ from lacero_protocol.messages import (Ack, Control, Error, Join, Joined, Pose, P
 from ..mesh.default_tissue import slab
 from ..mesh.tissue import TissueMesh
 from ..softbody.body import PhysicsParams
-from .session import Session, SessionLimits
+from ..softbody.particles import check_range
+from .session import CapError, Session, SessionLimits
 
 log = logging.getLogger("lacero.server")
 
@@ -149,11 +150,14 @@ class Server:
 
     def resolve_mesh(self, name: str) -> Path:
         """A mesh path the server may read: inside a mesh root after resolving symbolic links."""
-        path = Path(os.path.realpath(name))
-        if not any(path == r or r in path.parents for r in self.roots):
-            raise ValueError(f"mesh {name!r} is outside the folders this server may read")
-        if not path.is_file():
-            raise ValueError(f"mesh {name!r} does not exist")
+        try:
+            path = Path(os.path.realpath(name))
+            if not any(path == r or r in path.parents for r in self.roots):
+                raise ValueError(f"mesh {name!r} is outside the folders this server may read")
+            if not path.is_file():
+                raise ValueError(f"mesh {name!r} does not exist")
+        except OSError as exc:  # a name too long for the file system, say
+            raise ValueError(f"mesh {name[:80]!r}: {exc.strerror}") from None
         return path
 
     def _join(self, query, sid: str, msg: Join) -> None:
@@ -176,6 +180,12 @@ class Server:
             except ValueError as exc:
                 self._reply(query, Error("bad_mesh", str(exc), key))
                 return
+            if physics.d is not None:
+                try:
+                    check_range(mesh.vertex_pos[: mesh.vertex_count], physics.d)
+                except ValueError as exc:
+                    self._reply(query, Error("bad_physics", str(exc), key))
+                    return
             if mesh.vertex_count > self.config.max_vertices:
                 self._reply(query, Error("vertex_cap", f"mesh has {mesh.vertex_count} vertices, over the cap of "
                                          f"{self.config.max_vertices}", key))
@@ -243,8 +253,10 @@ class Server:
             elif msg.op == "place_collider":
                 try:
                     session.place_collider(msg.name, msg.centre, msg.radius)
-                except ValueError as exc:
+                except CapError as exc:
                     raise _Refused("collider_cap", str(exc)) from None
+                except ValueError as exc:
+                    raise _Refused("bad_physics", str(exc)) from None
             elif msg.op == "remove_collider":
                 try:
                     session.remove_collider(msg.name)

@@ -27,6 +27,7 @@ from lacero_protocol.messages import IDENTITY, Animation, Delta, Error, Frame, P
 
 from ..mesh.tissue import TissueMesh
 from ..softbody.body import PhysicsParams, SoftBody
+from ..softbody.particles import check_range
 from ..tear.blade import blade_segment
 from ..tear.engine import BladeSample, TearEngine
 from .digest import change_total, face_total, vertex_total
@@ -66,6 +67,10 @@ def check_transform(values) -> np.ndarray:
                          "last row 0 0 0 1")
     return m
 
+
+
+class CapError(ValueError):
+    """A session holds as many of something as it may."""
 
 @dataclass
 class SessionLimits:
@@ -292,6 +297,10 @@ class Session:
         if pose.tool not in Pose.TOOLS:
             return Error("unknown_tool", f"tool {pose.tool!r} is not one of {', '.join(Pose.TOOLS)}",
                          f"pose/{pose.seq}")
+        if pose.radius > self.limits.max_pose_distance * self._size:
+            # a probe that large would fling the tissue tissue sizes away (and, near 1e308, to infinity)
+            return Error("bad_pose", f"pose {pose.seq} of {pose.client} has a radius of {pose.radius:g} m, more than "
+                         f"{self.limits.max_pose_distance:g} tissue sizes", f"pose/{pose.seq}")
         if pose.tool != "scalpel":
             self.engine.end_stroke(pose.client)
             self._tool_pose(pose, np.array(p_mesh))
@@ -431,6 +440,8 @@ class Session:
         if "d" in changes and changes["d"] != self.physics.d:
             if self.torn:
                 raise ValueError("d can only change on an untorn tissue (reset the session first)")
+            n = self.mesh.vertex_count
+            check_range(self.soft.rest_v[:n], new.d)  # before anything changes
             self.physics = new
             self._rest_and_rebuild()
         else:
@@ -451,8 +462,13 @@ class Session:
         self.engine.rebuild_grid()
 
     def place_collider(self, name: str, centre_world, radius: float) -> None:
+        """Place (or move) a collider; CapError at the cap, ValueError (nothing changed) for a radius over
+        ``max_pose_distance`` tissue sizes, which would fling the tissue that far (to infinity near 1e308)."""
         if name not in self.colliders and len(self.colliders) >= self.limits.max_colliders:
-            raise ValueError(f"session {self.id} holds its cap of {self.limits.max_colliders} colliders")
+            raise CapError(f"session {self.id} holds its cap of {self.limits.max_colliders} colliders")
+        if radius > self.limits.max_pose_distance * self._size:
+            raise ValueError(f"collider {name!r} has a radius of {radius:g} m, more than "
+                             f"{self.limits.max_pose_distance:g} tissue sizes")
         c = np.asarray(centre_world, np.float64)
         if not self._identity:
             c = self._inverse[:3, :3] @ c + self._inverse[:3, 3]

@@ -184,12 +184,27 @@ class Decomposition:
             for i, (s, m) in enumerate(zip(self.seeds, self.members()))]}
 
 
-def decompose(pos: np.ndarray, use: np.ndarray, d: float, columns: int = INITIAL_COLUMNS) -> Decomposition:
-    """Greedy range-d decomposition of the vertices ``pos[use]`` (see the module docstring)."""
+#: how many cells of d the farthest vertex may lie from the origin: the grid's cell numbers stay exact integers
+MAX_CELLS = 2.0 ** 40
+
+
+def check_range(pos: np.ndarray, d) -> None:
+    """ValueError unless ``d`` is a particle range the decomposition of vertices ``pos`` can use: finite, > 0,
+    and no vertex more than MAX_CELLS ranges from the origin (a range of 1e-160 m on a tissue a metre across
+    numbers its cells beyond any integer)."""
     if not (np.isfinite(d) and d > 0):
         raise ValueError(f"particle range d must be a finite number > 0, got {d!r}")
+    far = float(np.abs(pos).max()) if len(pos) else 0.0
+    if far / d > MAX_CELLS:
+        raise ValueError(f"particle range d = {d:g} m is too small for this tissue (a vertex lies {far:g} m from "
+                         f"the origin): at least {far / MAX_CELLS:.3g} m")
+
+
+def decompose(pos: np.ndarray, use: np.ndarray, d: float, columns: int = INITIAL_COLUMNS) -> Decomposition:
+    """Greedy range-d decomposition of the vertices ``pos[use]`` (see the module docstring)."""
     pos = np.ascontiguousarray(pos, np.float64)
     use = np.ascontiguousarray(use, np.bool_)
+    check_range(pos[use], d)
     n = len(pos)
     max_particles = max(16, int(use.sum()))
     while True:

@@ -129,7 +129,8 @@ class FaceGrid:
     def __init__(self, vertex_pos, face_vert, face_alive, cell: float):
         if not cell > 0.0:
             raise ValueError(f"cell must be positive, got {cell!r}")
-        self.cell = float(cell)
+        self.base_cell = float(cell)  # what every rebuild starts from (see rebuild)
+        self.cell = self.base_cell
         self.inv_cell = 1.0 / self.cell
         self.origin = np.zeros(3)
         self._stamp_value = 0
@@ -153,18 +154,27 @@ class FaceGrid:
         if getattr(self, "stamp", None) is None or len(self.stamp) < face_vert.shape[0]:
             self.stamp = np.zeros(face_vert.shape[0], np.int64)
             self._stamp_value = 0
+        self.cell, self.inv_cell = self.base_cell, 1.0 / self.base_cell
         n = grid_insert(vertex_pos, face_vert, faces, self.origin, self.inv_cell, self.head,
                         self.entry_face, self.entry_next, 0, self.cells)
         if n < 0:  # very large faces relative to the cell: grow the pool and try once more
             cap = len(self.entry_face)
             self.entry_face = np.empty(cap * 8, np.int32)
             self.entry_next = np.empty(cap * 8, np.int64)
+        for _ in range(64):  # 4^64 base cells hold any finite mesh
+            if n >= 0:
+                break
+            # still too many: the faces were stretched far (a huge collider or probe pushed the tissue away).
+            # Coarser cells hold them; the next rebuild starts from the base cell again
             self.head[:] = -1
             self.cells = _no_cells()
             n = grid_insert(vertex_pos, face_vert, faces, self.origin, self.inv_cell, self.head,
                             self.entry_face, self.entry_next, 0, self.cells)
             if n < 0:
-                raise ValueError("mesh faces are too large for the grid cell; choose a larger cell")
+                self.cell *= 4.0
+                self.inv_cell = 1.0 / self.cell
+        if n < 0:
+            raise ValueError("mesh faces are too large for any grid cell (are its positions finite?)")
         self.nentries = n
 
     def insert(self, vertex_pos, face_vert, face_alive, faces) -> None:
