@@ -68,9 +68,9 @@ def check_transform(values) -> np.ndarray:
     return m
 
 
-
 class CapError(ValueError):
     """A session holds as many of something as it may."""
+
 
 @dataclass
 class SessionLimits:
@@ -298,7 +298,7 @@ class Session:
             return Error("unknown_tool", f"tool {pose.tool!r} is not one of {', '.join(Pose.TOOLS)}",
                          f"pose/{pose.seq}")
         if pose.radius > self.limits.max_pose_distance * self._size:
-            # a probe that large would fling the tissue tissue sizes away (and, near 1e308, to infinity)
+            # a probe or grabber that large would fling the tissue as far (and, near 1e308, to infinity)
             return Error("bad_pose", f"pose {pose.seq} of {pose.client} has a radius of {pose.radius:g} m, more than "
                          f"{self.limits.max_pose_distance:g} tissue sizes", f"pose/{pose.seq}")
         if pose.tool != "scalpel":
