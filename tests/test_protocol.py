@@ -234,6 +234,14 @@ def _raw(**body):
     (msgpack.packb([1, 2, 3]), "bad_message"),
     (_raw(v=2, kind="pose"), "bad_version"),
     (_raw(v=True, kind="pose"), "bad_version"),
+    (_raw(v=1.0, kind="pose"), "bad_version"),  # v is the integer 1
+    # a client id names the client's pose key: 1-64 characters of A-Z a-z 0-9 _ -
+    (_raw(v=1, kind="join", client="a/b", mesh=None, width=0.0, blade_length=0.02), "bad_message"),
+    (_raw(v=1, kind="join", client="", mesh=None, width=0.0, blade_length=0.02), "bad_message"),
+    (_raw(v=1, kind="control", client="c" * 65, op="reset"), "bad_message"),
+    (_raw(v=1, kind="snapshot_request", client="x.y"), "bad_message"),
+    (_raw(v=1, kind="pose", client="x y", seq=1, t=0.0, tool="scalpel", p=[0, 0, 0], q=[0, 0, 0, 1],
+          active=True), "bad_message"),
     (_raw(v=1, kind="teleport"), "unknown_kind"),
     (_raw(v=1, kind="pose", client="c", seq=1, t=0.0, tool="scalpel", p=[0, 0, float("nan")], q=[0, 0, 0, 1],
           active=True), "bad_message"),

@@ -5,11 +5,16 @@ from __future__ import annotations
 import re
 
 PREFIX = "lacero/v1"
-_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")  # whole ids only (fullmatch: "$" would let a final newline by)
+
+
+def is_id(value) -> bool:
+    """Whether ``value`` may be a session or client id."""
+    return isinstance(value, str) and _ID.fullmatch(value) is not None
 
 
 def check_id(value: str, what: str) -> str:
-    if not isinstance(value, str) or not _ID.match(value):
+    if not is_id(value):
         raise ValueError(f"{what} must be 1-64 characters of A-Z a-z 0-9 _ -, got {value!r}")
     return value
 

@@ -16,6 +16,8 @@ from typing import ClassVar
 import msgpack
 import numpy as np
 
+from .keys import is_id
+
 VERSION = 1
 DEFAULT_MAX_BYTES = 1 << 20
 
@@ -491,7 +493,7 @@ def decode(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES, expect: type[Message
         raise ProtocolError(f"not valid msgpack ({type(exc).__name__})") from None
     if not isinstance(body, dict):
         raise ProtocolError("a message must be a msgpack map")
-    if body.get("v") != VERSION or isinstance(body.get("v"), bool):
+    if type(body.get("v")) is not int or body["v"] != VERSION:  # the integer 1: not 1.0, not true
         raise ProtocolError(f"unsupported protocol version {body.get('v')!r} (this side speaks {VERSION})",
                             "bad_version")
     kind = body.get("kind")
@@ -518,7 +520,15 @@ def decode(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES, expect: type[Message
     return msg
 
 
+def _validate_client(msg) -> None:
+    """A client's id names its pose key: 1-64 characters of A-Z a-z 0-9 _ - (see PROTOCOL.md)."""
+    if not is_id(msg.client):
+        raise ProtocolError(f"{msg.KIND}.client must be 1-64 characters of A-Z a-z 0-9 _ -, got "
+                            f"{msg.client[:70]!r}{'...' if len(msg.client) > 70 else ''}")
+
+
 def _validate_pose(msg: Pose) -> None:
+    _validate_client(msg)
     if max(abs(c) for c in msg.q) == 0.0:
         raise ProtocolError("pose.q is a zero quaternion", "bad_pose")
     if msg.radius < 0:
@@ -526,6 +536,7 @@ def _validate_pose(msg: Pose) -> None:
 
 
 def _validate_join(msg: Join) -> None:
+    _validate_client(msg)
     if msg.width < 0:
         raise ProtocolError("join.width must be >= 0")
     if not msg.blade_length > 0:
@@ -533,6 +544,7 @@ def _validate_join(msg: Join) -> None:
 
 
 def _validate_control(msg: Control) -> None:
+    _validate_client(msg)
     if msg.op not in Control.OPS:
         raise ProtocolError(f"control.op must be one of {', '.join(Control.OPS)}, got {msg.op!r}")
     if msg.op == "set_transform" and msg.transform is None:
@@ -578,7 +590,7 @@ def _validate_delta(msg: Delta) -> None:
 
 #: the checks across fields, per message class (field types are checked while decoding)
 _VALIDATORS = {Pose: _validate_pose, Join: _validate_join, Control: _validate_control, Frame: _validate_frame,
-               Snapshot: _validate_faces, Delta: _validate_delta}
+               Snapshot: _validate_faces, Delta: _validate_delta, SnapshotRequest: _validate_client}
 
 
 IDENTITY = (1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0)
