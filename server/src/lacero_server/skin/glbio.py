@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..mesh.io import PART, MeshError, _unweld, check_faces, check_positions, weld, write_atomic
+from ..mesh.io import PART, MeshError, _unweld, check_positions, weld, write_atomic
 from ..mesh.tissue import SKIN_JOINTS, SKIN_WEIGHTS, TissueMesh
 from .gltf import SkinnedModel, has_skin, load_gltf, read_document
 from .pose import Skeleton
@@ -78,8 +78,7 @@ def _load_skinned(path, document) -> LoadedSkinned:
     if "normal" in model.corner:
         n = model.corner["normal"] @ np.linalg.inv(w[:3, :3])
         corner["normal"] = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-300)
-    check_positions(path, pos)
-    check_faces(path, np.asarray(faces), len(pos))
+    check_positions(path, pos)  # (the reader already checked that the faces index existing vertices)
     wpos, wfaces = weld(pos, faces)
     bad = (wfaces[:, 0] == wfaces[:, 1]) | (wfaces[:, 1] == wfaces[:, 2]) | (wfaces[:, 0] == wfaces[:, 2])
     if bad.all():
