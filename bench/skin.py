@@ -127,6 +127,7 @@ def walking_session(path: Path, res: dict) -> dict:
         s = Session(case, make, 0.0, 0.6, sent.append, SessionLimits(), skin=skin)
         s.stop()
         s.join_worker()
+        s.admit("c")
         if case == "walking":
             s.animate("play")
         times, server = [], []

@@ -254,6 +254,10 @@ def _raw(**body):
     (_raw(v=1, kind="pose", client="c", seq=1, t=0.0, tool="scalpel", p=[0, 0, 0], q=[0, 0, 0, 1]),
      "bad_message"),
     (_raw(v=1, kind="join", client="c", mesh=None, width=-1.0, blade_length=0.02), "bad_message"),
+    # width and blade_length have no wire default (the Python class's defaults are for building messages)
+    (_raw(v=1, kind="join", client="c", mesh=None, blade_length=0.02), "bad_message"),
+    (_raw(v=1, kind="join", client="c", mesh=None, width=0.0), "bad_message"),
+    (_raw(v=1, kind="error", code="internal", message="x"), "bad_message"),
     (_raw(v=1, kind="control", client="c", op="explode"), "bad_message"),
     (_raw(v=1, kind="control", client="c", op="set_transform", transform=None), "bad_message"),
     (_raw(v=1, kind="control", client="c", op="place_collider", name="ball", centre=[0, 0, 0]), "bad_message"),
@@ -277,6 +281,31 @@ def test_malformed_messages_raise_one_protocol_error(data, code):
     with pytest.raises(M.ProtocolError) as err:
         M.decode(data)
     assert err.value.code == code
+
+
+def test_only_optional_and_may_omit_fields_may_be_left_out():
+    """A missing key of an optional (``?``) type reads as nil, a MAY_OMIT field as its default; any other missing
+    field is refused, naming it."""
+    join = M.decode(_raw(v=1, kind="join", client="c", width=0.0, blade_length=0.03))
+    assert join.mesh is None and join.d is None and join.blade_length == 0.03
+    pose = M.decode(_raw(v=1, kind="pose", client="c", seq=1, t=0.0, tool="probe", p=[0, 0, 0], q=[0, 0, 0, 1],
+                         active=True))
+    assert pose.radius == 0.0
+    assert M.decode(_raw(v=1, kind="control", client="c", op="reset")).transform is None
+    for name in NAMES:
+        msg = M.decode((VECTORS / f"{name}.msgpack").read_bytes())
+        body = msgpack.unpackb(msg.encode(), raw=False)
+        types = dict(type(msg).FIELDS)
+        for key in types:
+            short = msgpack.packb({k: v for k, v in body.items() if k != key}, use_bin_type=True)
+            if types[key].endswith("?") or key in type(msg).MAY_OMIT:
+                try:
+                    M.decode(short)
+                except M.ProtocolError as exc:  # only an op's own rule may want it (place_collider's name)
+                    assert "is missing" not in str(exc) and key in str(exc), (name, key, exc)
+            else:
+                with pytest.raises(M.ProtocolError, match=rf"{msg.KIND}\.{key} is missing"):
+                    M.decode(short)
 
 
 def test_binary_arrays_are_checked_for_dtype_and_shape():

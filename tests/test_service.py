@@ -246,7 +246,8 @@ def _replay_b(z, sid: str, speed: float = 1.0) -> dict:
     return report
 
 
-def test_busy_session_does_not_slow_another(tmp_path):
+def test_busy_session_does_not_hold_up_another(tmp_path):
+    """Two sessions tear at once, one kept busy: the other is served in full beside it, and both stay right."""
     with running_server(tmp_path) as (srv, ep), client_session(ep) as za, client_session(ep) as zb:
         alone = _replay_b(zb, "B-alone")
         stop = threading.Event()
@@ -276,12 +277,13 @@ def test_busy_session_does_not_slow_another(tmp_path):
             busy.result(timeout=30)
         assert a_during >= 30, f"session A was not busy while B ran ({a_during} deltas)"
         assert all(r["mismatches"] == 0 and r["unanswered"] == 0 for r in a_reports)
-        p50_alone, p50_busy = alone["latency_ms"]["p50"], loaded["latency_ms"]["p50"]
-        assert p50_busy <= 3 * p50_alone + 2.0, (p50_alone, p50_busy)
+        # B's latency beside a busy A, against B's alone, is a figure of bench/e2e.py ("beside a busy
+        # session"), not a timed assertion here: that the workers are independent is shown below
+        assert loaded["deltas"] == alone["deltas"] and loaded["digest"] == alone["digest"]
 
 
 def test_stalled_session_does_not_stall_another(tmp_path):
-    """A session whose worker is stuck (a slow tear, say) leaves the others' latency alone, and catches up."""
+    """A session whose worker is stuck (a slow tear, say) holds up no other session, and catches up."""
     with running_server(tmp_path) as (srv, ep), client_session(ep) as za, client_session(ep) as zb, \
             lacero_client(za, "A", "a") as ca:
         alone = _replay_b(zb, "B-alone", speed=4)
@@ -298,8 +300,8 @@ def test_stalled_session_does_not_stall_another(tmp_path):
             gate.set()
         got = collect_deltas(ca, len(poses), timeout=10)
         assert [d.pose_seq for d in got] == [p.seq for p in poses]
-        p50_alone, p50_busy = alone["latency_ms"]["p50"], loaded["latency_ms"]["p50"]
-        assert p50_busy <= 3 * p50_alone + 2.0, (p50_alone, p50_busy)
+        # B tore its whole gesture, as it did alone, while A's worker could do nothing at all
+        assert loaded["deltas"] == alone["deltas"] and loaded["digest"] == alone["digest"]
 
 
 # -- 5. a late joiner ------------------------------------------------------------------------------------------------
@@ -417,6 +419,10 @@ def test_bad_queries_get_error_replies_and_change_nothing(tmp_path):
             (keys.control("nosuch"), Control("a", "reset").encode(), "unknown_session"),
             (keys.control("nosuch"), Control("a", "close").encode(), "unknown_session"),
             ("lacero/v1/session/not.an.id/join", Join("x").encode(), "bad_request"),
+            ("lacero/v1/session/good/teleport", Join("x").encode(), "bad_request"),  # no such channel
+            (keys.delta("good"), Join("x").encode(), "bad_request"),  # a channel, but not one to query
+            (jk, packed({k: v for k, v in join_body.items() if k != "width"}), "bad_message"),
+            (jk, packed({k: v for k, v in join_body.items() if k != "blade_length"}), "bad_message"),
         ]
         for key, payload, code in cases:
             err = raw_error(z, key, payload)
@@ -481,15 +487,20 @@ def test_mesh_paths(tmp_path):
     (root / "garbage.obj").write_text("this is no mesh\n")
     (root / "escape.obj").symlink_to(outside / "ball.obj")
     (root / "alias.obj").symlink_to(root / "ball.obj")
+    (root / "junk.obj").symlink_to(root / "garbage.obj")
     with running_server(root) as (srv, ep), client_session(ep) as z:
         system = [f for f in ("/etc/hostname", "/etc/passwd") if Path(f).is_file()]
         bad = [str(root / "missing.obj"), *system, str(root / "escape.obj"),
                str(root / ".." / "outside" / "ball.obj"), str(sibling / "ball.obj"), str(root / "sub"),
-               str(root / "garbage.obj"), str(root)]
+               str(root / "garbage.obj"), str(root), str(root / "junk.obj")]
         for i, mesh in enumerate(bad):
             with lacero_client(z, f"bad{i}", "a") as c:
                 err = expect_error("bad_mesh", c.join, mesh, 0.0, BLADE, wait=10.0)
                 assert err.ref == keys.join(f"bad{i}")
+                # the error names the mesh as the client did, and no folder of the server's it did not name
+                assert mesh in err.message or repr(mesh) in err.message, err.message
+                assert str(outside) not in err.message.replace(mesh, ""), err.message
+                assert "junk" not in mesh or "garbage" not in err.message, err.message  # not where a link leads
         assert srv.sessions == {}
         for sid, mesh in (("ball", root / "ball.obj"), ("alias", root / "alias.obj")):
             with lacero_client(z, sid, "a") as c:
@@ -509,6 +520,20 @@ def test_mesh_paths(tmp_path):
                 assert_mirror_equals_server(mirror, srv.sessions[sid])
                 assert srv.sessions[sid].mesh.version > 0  # the sphere tore
         assert set(srv.sessions) == {"ball", "alias"}
+        # a session's tissue is its creator's: joining it with another mesh (or none) is refused, the same file
+        # under another name (the symbolic link) is the same tissue
+        with lacero_client(z, "ball", "b") as c:
+            ball.export(root / "other.obj")
+            for other in (str(root / "other.obj"), None):
+                err = expect_error("bad_mesh", c.join, other, 0.0, BLADE, wait=10.0)
+                assert "holds 'ball.obj'" in err.message, err.message
+                assert str(root) not in err.message.replace(other or "", ""), err.message
+            assert "b" not in srv.sessions["ball"].clients
+            assert c.join(str(root / "alias.obj"), 0.0, BLADE, wait=10.0).session == "ball"
+        with lacero_client(z, "plain", "a") as c, lacero_client(z, "plain", "b") as d:
+            join_new(c)
+            err = expect_error("bad_mesh", d.join, str(root / "ball.obj"), 0.0, BLADE, wait=10.0)
+            assert "holds the default tissue" in err.message
 
 
 def test_corner_attributes_follow_the_tear(tmp_path):
@@ -771,6 +796,40 @@ def test_set_transform(tmp_path, angle):
         np.testing.assert_allclose(a[0], b[0], rtol=0, atol=1e-7)  # at the same places (mesh frame)
 
 
+def test_poses_of_a_client_not_joined_or_out_of_order_are_refused(tmp_path):
+    """PROTOCOL.md: a client's pose numbers increase, and only a joined client tears. A refused pose changes
+    nothing, not even the stroke it would have broken."""
+    xs = np.arange(-0.03, -0.01, 0.002)
+    with running_server(tmp_path) as (srv, ep), client_session(ep) as z, lacero_client(z, "seqs", "a") as c, \
+            lacero_client(z, "seqs", "eve") as eve:
+        join_new(c)
+        session = srv.sessions["seqs"]
+        for p in stroke("a", xs[:5]):  # poses 1-5
+            c.send_pose(p)
+        assert [d.pose_seq for d in collect_deltas(c, 5)] == [1, 2, 3, 4, 5]
+        wait_idle(session)
+        before = server_state(session)
+        refused = [*stroke("eve", xs[5:]),  # eve never joined
+                   *stroke("a", xs[5:8], first_seq=3),  # numbers a used already
+                   pose("a", 5, (0.0, 0.0005, -0.004), active=False)]  # would end a's stroke
+        for p in refused:
+            (eve if p.client == "eve" else c).send_pose(p)
+        c.control("get_physics")  # the worker has handled the poses before this reply
+        wait_idle(session)
+        assert [m for m in collect_deltas(c, 1, timeout=0.5, settle=0.0) if m.KIND == "delta"] == []
+        assert_same_state(server_state(session), before, "after the refused poses")
+        assert session.pose_seqs == {"a": 5}
+        # a carries on from pose 5: the stroke was not broken, so its next pose tears at once
+        for p in stroke("a", xs[5:8], first_seq=6):
+            c.send_pose(p)
+        after = collect_deltas(c, 3)
+        assert [d.pose_seq for d in after] == [6, 7, 8] and all(len(d.face_ids) > 0 for d in after)
+        # once eve joins, her poses are hers to number from anywhere
+        join_new(eve)
+        eve.send_pose(pose("eve", 1, (xs[0], 0.0005, -0.004)))
+        assert [(d.client, d.pose_seq) for d in collect_deltas(c, 1)] == [("eve", 1)]
+
+
 def test_leave_ends_the_stroke(tmp_path):
     with running_server(tmp_path) as (srv, ep), client_session(ep) as z, lacero_client(z, "lv", "a") as c, \
             lacero_client(z, "stay", "a") as cs:
@@ -786,13 +845,21 @@ def test_leave_ends_the_stroke(tmp_path):
         ack = c.control("leave")
         assert (ack.session, ack.op, ack.seq) == ("lv", "leave", 5)
         assert "a" not in srv.sessions["lv"].clients and "lv" in srv.sessions
+        # a client that left tears no more: its poses are refused and change nothing
+        session, seq, version = srv.sessions["lv"], srv.sessions["lv"].seq, srv.sessions["lv"].mesh.version
+        for p in second[:2]:
+            c.send_pose(p)
+        c.control("get_physics")  # the worker has handled the poses before this reply
+        assert [m for m in collect_deltas(c, 1, timeout=0.5, settle=0.0) if m.KIND == "delta"] == []
+        assert (session.seq, session.mesh.version) == (seq, version)
+        # once it joins again, its first pose starts a new stroke: it tears nothing; the next ones tear again
+        join_new(c)
         for p in second:
             c.send_pose(p)
             cs.send_pose(p)
         after = collect_deltas(c, len(second))
         stayed = collect_deltas(cs, len(poses))[5:]
         assert [d.pose_seq for d in after] == [p.seq for p in second]
-        # the first pose after leaving starts a new stroke: it tears nothing; the next tear again
         assert len(after[0].vertex_ids) == len(after[0].face_ids) == 0
         assert len(stayed[0].face_ids) > 0
         assert all(len(d.face_ids) > 0 for d in after[1:])

@@ -235,14 +235,14 @@ def test_colliders_and_probes_larger_than_the_limit_are_refused_and_large_ones_k
         c.join(None, 0.0, BLADE, wait=10.0)
         session = srv.sessions["big"]
         before = c.control("get_physics")
-        for radius in (1e308, 1000.0):
+        for seq, radius in enumerate((1e308, 1000.0), start=1):
             err = pytest.raises(ServerError, c.control, "place_collider", name="big", centre=(0.0, 0.0, 0.0),
                                 radius=radius).value.error
             assert err.code == "bad_physics" and "tissue sizes" in err.message
             assert c.control("get_physics") == before
             got = []
             session.submit(lambda: got.append(session.handle_pose(
-                Pose("hs", 1, 1.0, "probe", (0.0, 0.0, 0.0), UPRIGHT, True, radius))))
+                Pose("hs", seq, 1.0, "probe", (0.0, 0.0, 0.0), UPRIGHT, True, radius))))
             wait_for(lambda: got, 10, "the probe pose handled")
             assert got[0] is not None and got[0].code == "bad_pose" and "radius" in got[0].message
         # eight tissue sizes (1 m) is allowed: it flings the tissue a metre away, and the session goes on
@@ -349,6 +349,8 @@ def test_a_tear_finds_the_tissue_where_it_was_pulled_to(tmp_path):
     s = Session("lift", default_tissue, 0.0, blade, sent.append, SessionLimits())
     s.stop()
     s.join_worker()
+    s.admit("g")
+    s.admit("k")
     top = np.array([0.0, 0.0, 0.0005])
     s.handle_pose(tool_pose("g", 1, "grabber", top, radius=0.004))
     for k in range(1, 61):

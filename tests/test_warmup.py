@@ -30,6 +30,7 @@ def test_a_session_after_warm_up_compiles_nothing_new():
     for name, width in (("curved", 0.0), ("curved", 0.002), ("tear_and_grab", 0.0), ("probe", 0.0)):
         gesture = load(gestures.path(name))
         s = Session(f"w{width}", default_tissue, width, 0.02, lambda b: None, SessionLimits())
+        s.submit(lambda s=s: s.admit("c"))
         try:
             for i, x in enumerate(gesture.samples):
                 pose = Pose("c", i, 0.0, x.tool, x.p, x.q, x.active, gesture.tool.radius or 0.0)
@@ -61,6 +62,7 @@ def test_a_skinned_session_after_warm_up_compiles_nothing_new():
     warm_up()
     before = {f.__name__: len(f.signatures) for f in ENTRY_POINTS}
     s = Session("skin", make, 0.0, 0.6, lambda b: None, SessionLimits(), skin=skin)
+    s.submit(lambda: s.admit("c"))
     try:
         s.submit(lambda: s.animate("play"))
         q = (math.sin(math.pi / 4), 0.0, 0.0, math.cos(math.pi / 4))

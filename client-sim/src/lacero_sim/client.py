@@ -32,6 +32,7 @@ class LaceroClient:
         self.client_id = keys.check_id(client_id, "client id")
         self.bytes_up = 0
         self.bytes_down = 0
+        self.pose_seq = 0  # the last pose number given out: a client's pose numbers increase (PROTOCOL.md)
         self.deltas: queue.Queue = queue.Queue()
         #: called (no arguments) on the Zenoh callback thread after each update is queued
         self.on_update = None
@@ -104,6 +105,11 @@ class LaceroClient:
         if reply is None:
             raise TimeoutError(f"no reply to control {op!r}")
         return reply
+
+    def next_pose_seq(self) -> int:
+        """The number of this client's next pose, after every one given out before (one replay after another)."""
+        self.pose_seq += 1
+        return self.pose_seq
 
     def send_pose(self, pose: Pose) -> None:
         data = pose.encode()

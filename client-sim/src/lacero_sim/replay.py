@@ -183,7 +183,8 @@ def replay(client: LaceroClient, gesture: Gesture, mirror: Mirror, speed: float 
     try:
         t0 = time.perf_counter()
         start_t = gesture.samples[0].t if gesture.samples else 0.0
-        for seq, s in enumerate(gesture.samples, start=1):
+        for s in gesture.samples:
+            seq = client.next_pose_seq()
             due = t0 + (s.t - start_t) / speed
             r.drain(block_until=None)
             while (wait := due - time.perf_counter()) > 0:

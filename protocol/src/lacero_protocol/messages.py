@@ -153,6 +153,9 @@ def _encoder(ftype: str):
 class Message:
     KIND: ClassVar[str] = ""
     FIELDS: ClassVar[tuple[tuple[str, str], ...]] = ()
+    #: fields a sender may leave out besides the optional (``?``) ones: a decoder takes their default. Every other
+    #: field must be there, whatever default the class gives it for building messages in Python
+    MAY_OMIT: ClassVar[frozenset[str]] = frozenset()
 
     def encode(self) -> bytes:
         body = {"v": VERSION, "kind": self.KIND}
@@ -182,6 +185,7 @@ class Message:
 
 _CODECS: dict[type, tuple] = {}
 _DEFAULTS: dict[type, dict] = {}
+_WIRE_DEFAULTS: dict[type, dict] = {}
 
 
 def _defaults(cls) -> dict:
@@ -198,6 +202,17 @@ def _defaults(cls) -> dict:
             else:
                 d[f.name] = None
         _DEFAULTS[cls] = d
+    return d
+
+
+def _wire_defaults(cls) -> dict:
+    """Per message class, built once: field name -> a function giving the value a decoder takes when the field is
+    missing, or None when a message must carry it (PROTOCOL.md: optional types and ``MAY_OMIT`` fields only)."""
+    d = _WIRE_DEFAULTS.get(cls)
+    if d is None:
+        kinds = dict(cls.FIELDS)
+        d = _WIRE_DEFAULTS[cls] = {name: make if kinds[name].endswith("?") or name in cls.MAY_OMIT else None
+                                   for name, make in _defaults(cls).items()}
     return d
 
 
@@ -269,6 +284,7 @@ class Snapshot(Message):
     FIELDS: ClassVar = (("session", "str"), ("seq", "int"), ("version", "int"), ("positions", "f4x3"),
                         ("face_ids", "u4"), ("face_vert", "u4x3"), ("digest", "uint64"), ("transform", "vec16"),
                         ("face_uv", "f4x6"), ("face_normal", "f4x9"))
+    MAY_OMIT: ClassVar = frozenset({"face_uv", "face_normal"})
     session: str
     seq: int
     version: int
@@ -290,6 +306,7 @@ class Pose(Message):
     TOOLS: ClassVar = ("scalpel", "grabber", "probe")
     FIELDS: ClassVar = (("client", "str"), ("seq", "int"), ("t", "float"), ("tool", "str"), ("p", "vec3"),
                         ("q", "vec4"), ("active", "bool"), ("radius", "float"))
+    MAY_OMIT: ClassVar = frozenset({"radius"})
     client: str
     seq: int
     t: float
@@ -312,6 +329,7 @@ class Delta(Message):
                         ("face_ids", "u4"), ("face_vert", "u4x3"), ("moved_ids", "u4"), ("moved_pos", "f4x3"),
                         ("digest", "uint64"), ("client", "str"), ("pose_seq", "int"), ("pose_t", "float"),
                         ("server_us", "int"), ("face_uv", "f4x6"), ("face_normal", "f4x9"))
+    MAY_OMIT: ClassVar = frozenset({"server_us", "face_uv", "face_normal"})
     session: str
     seq: int
     prev: int
@@ -506,7 +524,7 @@ def decode(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES, expect: type[Message
     # field): the fields are checked above and the messages have no __post_init__
     msg = object.__new__(cls)
     values = msg.__dict__
-    defaults = _defaults(cls)
+    defaults = _wire_defaults(cls)
     for name, check in _codecs(cls)[0]:
         if name in body:
             values[name] = check(kind, name, body[name])

@@ -42,6 +42,10 @@ class ServerConfig:
     physics_rate: float = 90.0
 
 
+#: what each query channel of a session takes
+_QUERY_KINDS = {"join": Join, "snapshot": SnapshotRequest, "control": Control}
+
+
 class _Refused(Exception):
     def __init__(self, code: str, message: str):
         super().__init__(message)
@@ -60,6 +64,7 @@ class Server:
         self.roots = [Path(os.path.realpath(r)) for r in config.mesh_roots]
         self.sessions: dict[str, Session] = {}
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._sources: dict[str, Path | None] = {}  # the mesh file each session was made from (None: default)
         self._lock = threading.Lock()
         self._admin: queue.Queue = queue.Queue()
         self._stop = threading.Event()
@@ -77,14 +82,15 @@ class Server:
         try:
             sid, channel, _ = keys.parse(key)
             keys.check_id(sid, "session id")
+            if channel not in _QUERY_KINDS:
+                raise ValueError(f"{key!r} is no query channel of a session (join, snapshot or control)")
             payload = query.payload.to_bytes() if query.payload is not None else b""
             msg = decode(payload, self.config.max_message_bytes)
         except (ValueError, ProtocolError) as exc:
             code = getattr(exc, "code", "bad_request")
             self._reply(query, Error(code, str(exc), key))
             return
-        expected = {"join": Join, "snapshot": SnapshotRequest, "control": Control}.get(channel)
-        if expected is None or not isinstance(msg, expected):
+        if not isinstance(msg, _QUERY_KINDS[channel]):
             self._reply(query, Error("unexpected_kind", f"a {msg.KIND!r} message does not belong on {channel!r}",
                                      key))
             return
@@ -162,8 +168,20 @@ class Server:
 
     def _join(self, query, sid: str, msg: Join) -> None:
         key = str(query.key_expr)
+        try:
+            source = None if msg.mesh is None else self.resolve_mesh(msg.mesh)
+        except ValueError as exc:
+            self._reply(query, Error("bad_mesh", str(exc), key))
+            return
         with self._lock:
             session = self.sessions.get(sid)
+        if session is not None and self._sources.get(sid) != source:
+            # the session's tissue is its creator's: a joiner naming another mesh would draw one it did not ask for
+            held = self._sources.get(sid)
+            held = "the default tissue" if held is None else repr(held.name)
+            wanted = "the default tissue" if msg.mesh is None else repr(msg.mesh)
+            self._reply(query, Error("bad_mesh", f"session {sid!r} holds {held}, not {wanted}", key))
+            return
         if session is None:
             if len(self.sessions) >= self.config.max_sessions:
                 self._reply(query, Error("session_cap", f"this server holds its cap of {self.config.max_sessions} "
@@ -175,10 +193,10 @@ class Server:
                 self._reply(query, Error("bad_physics", str(exc), key))
                 return
             try:
-                make, skin = self._mesh_factory(msg.mesh)
+                make, skin = self._mesh_factory(source)
                 mesh = make()
-            except ValueError as exc:
-                self._reply(query, Error("bad_mesh", str(exc), key))
+            except ValueError as exc:  # named as the client named it: the server's own folders are its business
+                self._reply(query, Error("bad_mesh", str(exc).replace(str(source), msg.mesh or ""), key))
                 return
             if physics.d is not None:
                 try:
@@ -197,24 +215,24 @@ class Server:
             with self._lock:
                 self.sessions[sid] = session
                 self._publishers[sid] = pub
+                self._sources[sid] = source
             log.info("session %s created for %s (%s, %d vertices, width %g)", sid, msg.client,
                      msg.mesh or "default tissue", mesh.vertex_count, msg.width)
 
         def joined():
-            session.clients.add(msg.client)
-            session.blades[msg.client] = msg.blade_length
+            session.admit(msg.client, msg.blade_length)  # one joining again may number its poses afresh
             self._reply(query, Joined(sid, msg.client, session.seq, session.mesh.version, session.width,
                                       session.mesh.vertex_count, session.face_count,
                                       tuple(session.transform.ravel())))
         session.submit(joined)
 
-    def _mesh_factory(self, name):
-        """(a function making the session's tissue mesh afresh, (skinned model, placement) or None)."""
-        if name is None:
+    def _mesh_factory(self, path: Path | None):
+        """(a function making the session's tissue mesh afresh, (skinned model, placement) or None), from a path
+        that ``resolve_mesh`` gave, or None for the default tissue."""
+        if path is None:
             return default_tissue, None
         from ..mesh.io import MeshError, load_mesh
         from ..skin.glbio import load_skinned, skinned_document
-        path = self.resolve_mesh(name)
         document = skinned_document(path)
         if document is not None:
             try:
@@ -234,8 +252,7 @@ class Server:
         reply = None
         try:
             if msg.op == "leave":
-                session.clients.discard(msg.client)
-                session.engine.end_stroke(msg.client)
+                session.dismiss(msg.client)
             elif msg.op == "reset":
                 session.reset(msg.client)
             elif msg.op == "set_transform":
@@ -288,6 +305,7 @@ class Server:
         with self._lock:
             session = self.sessions.pop(sid, None)
             pub = self._publishers.pop(sid, None)
+            self._sources.pop(sid, None)
         if session is not None:
             session.stop()
             log.info("session %s closed", sid)

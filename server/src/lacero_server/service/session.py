@@ -108,6 +108,7 @@ class Session:
         self._identity = True
         self.clients: set[str] = set()
         self.blades: dict[str, float] = {}
+        self.pose_seqs: dict[str, int] = {}  # each joined client's last pose seq (-1 until its first pose)
         self.last_activity = time.monotonic()
         self.seq = 0
         self._next_tick = time.perf_counter()
@@ -278,12 +279,31 @@ class Session:
         self._qinv = _quat_from_matrix(self._inverse[:3, :3])
         self._identity = bool(np.array_equal(m, np.eye(4)))
 
+    def admit(self, client: str, blade_length: float | None = None) -> None:
+        """Let a client tear and steer tools (a join): its scalpel's blade length, and its pose numbers afresh."""
+        self.clients.add(client)
+        self.blades[client] = self.blade_length if blade_length is None else blade_length
+        self.pose_seqs[client] = -1
+
+    def dismiss(self, client: str) -> None:
+        """A client leaves: its stroke ends, and its later poses are refused until it joins again."""
+        self.clients.discard(client)
+        self.pose_seqs.pop(client, None)
+        self.engine.end_stroke(client)
+
     def handle_pose(self, pose: Pose, received: float | None = None) -> Error | None:
         """Tear for one pose and publish its delta (active poses only). Returns an error, or None.
 
         ``received`` (time.perf_counter() when the pose arrived) lets the delta say how long the server
         took, for latency dashboards."""
         self._finish_tear()
+        if pose.client not in self.clients:
+            return Error("not_joined", f"pose {pose.seq} of {pose.client}, which has not joined session {self.id} "
+                         "(or has left it)", f"pose/{pose.seq}")
+        last = self.pose_seqs[pose.client]
+        if pose.seq <= last:
+            return Error("bad_pose", f"pose {pose.seq} of {pose.client} does not follow its pose {last} (pose seq "
+                         "numbers increase)", f"pose/{pose.seq}")
         self._received = received
         # the tip in mesh space, as floats (numpy's call overhead would cost more on a 3-vector)
         if self._identity:
@@ -301,6 +321,7 @@ class Session:
             # a probe or grabber that large would fling the tissue as far (and, near 1e308, to infinity)
             return Error("bad_pose", f"pose {pose.seq} of {pose.client} has a radius of {pose.radius:g} m, more than "
                          f"{self.limits.max_pose_distance:g} tissue sizes", f"pose/{pose.seq}")
+        self.pose_seqs[pose.client] = pose.seq  # taken: a refused pose leaves everything as it was
         if pose.tool != "scalpel":
             self.engine.end_stroke(pose.client)
             self._tool_pose(pose, np.array(p_mesh))
