@@ -22,6 +22,11 @@ Steps:
    with a payload of the typical delta size, a replay of ``long`` on the default tissue, a replay of a generated
    continuous tear across bunny_3365's back. Interleaving keeps a change in machine load from skewing the
    ratios. Round trips are concatenated over the rounds.
+   Each round also replays ``long`` on a fresh default tissue beside a busy neighbour: another session of the
+   same server, started 1.5 s before, tearing ``long`` six times over at width 4 mm and twice its recorded speed
+   (180 poses a second, a separate ``lacero-sim`` process). Its latency against the plain ``long`` replays of
+   the same rounds is the figure for "a busy session does not slow another" (the tests show the sessions'
+   workers are independent; how much the shared CPU costs is measured here, not asserted there).
 4. Replay figures: each replay runs with ``--json --samples``, so per mesh the latency p50 and p99 are taken over
    all runs' samples pooled, as the round trips are (one replay of bunny_3365 has 91 samples: its own nearest-rank
    p99 is its maximum, a deeper tail than the raw RTT's p99). The per-run p50s and p99s are kept beside them; for
@@ -72,7 +77,9 @@ TARGETS = {
     "ratio_p50": 3.0,  # our p50 / raw zenoh p50
     "ratio_p99": 4.0,  # our p99 / raw zenoh p99
     "bunny_mean_delta_bytes": 4096,  # deltas of a continuous tear of bunny_3365, mean, <= 4 KB (KiB)
+    "neighbour_ratio_p50": 1.5,  # long's p50 beside a busy session / long's p50 alone (same rounds)
 }
+NEIGHBOUR_COPIES, NEIGHBOUR_SPEED, NEIGHBOUR_WIDTH, NEIGHBOUR_LEAD_S = 6, 2.0, 0.004, 1.5
 
 SERVER_RUN_FOR = 300.0  # the server and the echo stop by themselves after this, should this script die hard
 CHILD_RUN_FOR = 300.0
@@ -283,6 +290,39 @@ def run_replay(endpoint: str, gesture: str, session: str, mesh: str | None, time
     return rep
 
 
+def neighbour_gesture(path: Path) -> None:
+    """``long`` NEIGHBOUR_COPIES times over, one copy after another (each begins and ends inactive)."""
+    from lacero_sim.gestures import path as gesture_path
+
+    header, *samples = gesture_path("long").read_text().splitlines()
+    rows = [json.loads(line) for line in samples]
+    span = rows[-1]["t"] - rows[0]["t"] + 1.0 / RATE_HZ
+    out = [header]
+    for k in range(NEIGHBOUR_COPIES):
+        out += [json.dumps({**r, "t": round(r["t"] + k * span, 6)}) for r in rows]
+    path.write_text("\n".join(out) + "\n")
+
+
+def run_beside_busy(endpoint: str, gesture: Path, r: int) -> tuple[dict, dict]:
+    """(the replay of ``long`` beside a busy neighbour, the neighbour's own report and whether it outlasted)."""
+    cmd = [str(_exe("lacero-sim")), "replay", str(gesture), "-e", endpoint, "--json", "--session",
+           f"e2e-busy-{r % 10}", "--client", CLIENT_ID, "--join-timeout", "20", "--width", str(NEIGHBOUR_WIDTH),
+           "--speed", str(NEIGHBOUR_SPEED)]
+    busy = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(NEIGHBOUR_LEAD_S)
+        rep = run_replay(endpoint, "long", f"e2e-near-{r % 10}", None)
+        outlasted = busy.poll() is None
+        out, err = busy.communicate(timeout=120)
+    finally:
+        if busy.poll() is None:
+            busy.kill()
+            busy.wait()
+    neighbour = last_json_line(out) or {"error": f"no report (exit {busy.returncode}): {err[-500:]}"}
+    keep = ("deltas", "active_poses", "mismatches", "missing", "latency_ms")
+    return rep, {**{k: neighbour.get(k) for k in keep}, "exit_code": busy.returncode, "outlasted": outlasted}
+
+
 def probe_join_snapshot(endpoint: str, sessions: dict[str, str | None], blade: dict[str, float]) -> dict:
     """bytes_down of join + snapshot for each (probe session id -> mesh), via an in-process LaceroClient;
     each probe session is closed afterwards."""
@@ -397,6 +437,7 @@ def breakdown(paced_hz: float | None) -> dict:
     g = load("long")
     published: list = []
     s = Session("e2e-breakdown", default_tissue, 0.0, g.tool.blade_length, published.append, SessionLimits())
+    s.admit("e2e")  # as a join does
     try:
         mirror = Mirror(decode(s.snapshot().encode(), max_bytes=1 << 30))
         server, client, bad = [], [], 0
@@ -473,6 +514,20 @@ def build_table(res: dict) -> tuple[list, dict]:
                  + " ms")
         check(f"{label}: latency p50 / raw RTT p50", f"{tag}_ratio_p50", r["p50"], TARGETS["ratio_p50"])
         check(f"{label}: latency p99 / raw RTT p99", f"{tag}_ratio_p99", r["p99"], TARGETS["ratio_p99"])
+    m = res.get("beside_busy")
+    if m:
+        label = "default tissue, long, beside a busy session"
+        lat, r = m["latency_ms"], res["ratios"]["beside_busy"]
+        info(f"{label}: latency p50 / p99 ({m['runs']} runs pooled, n={lat['n']})",
+             f"{lat['p50']:.3f} / {lat['p99']:.3f} ms")
+        nb = m["neighbours"]
+        info("the busy session: deltas per run, all outlasted the replay beside it",
+             f"{', '.join(str(x['deltas']) for x in nb)}; {all(x['outlasted'] for x in nb)}")
+        bad = sum(m["mismatches"]) + sum(m["missing"]) + sum((x["mismatches"] or 0) + (x["missing"] or 0) for x in nb)
+        check(f"{label}: mismatches + missing, both sessions (sanity)", "beside_busy_mismatches_missing", bad, 0,
+              shown=str(bad))
+        check(f"{label}: latency p50 / alone p50", "neighbour_ratio_p50", r["p50"], TARGETS["neighbour_ratio_p50"])
+        info(f"{label}: latency p99 / alone p99", f"{r['p99']:.2f}")
     for b in res.get("breakdown", {}).get("cases", []):
         how = f"paced {b['paced_hz']:g} Hz" if b["paced_hz"] else "back to back"
         info(f"in-process, no network, long ({how}): server pose work p50 / p99",
@@ -509,6 +564,14 @@ def notes(res: dict) -> list[str]:
             out.append(f"{tag}: mean delta size differs between runs: {m['mean_delta_bytes_per_run']}")
         if any(d != a for d, a in zip(m["deltas"], m["active_poses"])):
             out.append(f"{tag}: deltas {m['deltas']} differ from active poses {m['active_poses']}")
+    m = res.get("beside_busy")
+    if m:
+        codes = [x["exit_code"] for x in m["neighbours"]]
+        if any(codes) or any(m["exit_codes"]):
+            out.append(f"beside_busy: lacero-sim exit codes {m['exit_codes']}, the busy session's {codes}")
+        if not all(x["outlasted"] for x in m["neighbours"]):
+            out.append("beside_busy: in some round the busy session ended before the replay beside it, so part of "
+                       "that replay ran alone")
     cases = res.get("breakdown", {}).get("cases", [])
     if len(cases) == 2 and cases[0]["server_pose_ms"]["p50_ms"] > 0:
         b2b, paced = cases
@@ -610,6 +673,9 @@ def run_bench(args) -> int:
         per_round = math.ceil(args.rtt_samples / reps)
         rtt, wake, lost, stale, handshakes = [], [], 0, 0, []
         reports = {t: [] for t in tags}
+        beside, neighbours = [], []
+        gesture_busy = tmpd / "long_x6.jsonl"
+        neighbour_gesture(gesture_busy)
         for r in range(1, reps + 1):
             pr = run_ping(echo_ep, typical, per_round, args.rtt_warmup)
             rtt += pr["rtt_ms"]
@@ -624,6 +690,12 @@ def run_bench(args) -> int:
                 reports[t].append(rep)
                 line.append(f"{t} p50 {rep['latency_ms']['p50']:.3f} p99 {rep['latency_ms']['p99']:.3f} ms "
                             f"({rep['deltas']} deltas)")
+            rep, nb = run_beside_busy(server_ep, gesture_busy, r)
+            beside.append(rep)
+            neighbours.append(nb)
+            lasted = "outlasted it" if nb["outlasted"] else "ENDED FIRST"
+            line.append(f"slab beside a busy session p50 {rep['latency_ms']['p50']:.3f} ms "
+                        f"(the neighbour: {nb['deltas']} deltas, {lasted})")
             print("; ".join(line), flush=True)
 
         res["raw_zenoh"] = {"payload_bytes": typical, "rate_hz": RATE_HZ, "warmup_per_round": args.rtt_warmup,
@@ -637,6 +709,12 @@ def run_bench(args) -> int:
             res[t] = m
             res["ratios"][t] = {"p50": round(m["latency_ms"]["p50"] / res["raw_zenoh"]["p50_ms"], 3),
                                 "p99": round(m["latency_ms"]["p99"] / res["raw_zenoh"]["p99_ms"], 3)}
+        m = combine(beside, res["join_snapshot"]["slab"]["join_snapshot_bytes"])
+        m["reports"], m["neighbours"] = beside, neighbours
+        res["beside_busy"] = m
+        alone = res["slab"]["latency_ms"]
+        res["ratios"]["beside_busy"] = {"p50": round(m["latency_ms"]["p50"] / alone["p50"], 3),
+                                        "p99": round(m["latency_ms"]["p99"] / alone["p99"], 3)}
     finally:
         codes = procs.stop_all()
         res["child_exit_codes"] = codes
