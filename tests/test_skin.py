@@ -299,10 +299,42 @@ def test_a_skinned_model_is_written_as_glb(tmp_path, capsys):
     assert not list(tmp_path.glob("x.*"))
 
 
+def _overwrite(g, accessor: int, value: float, rows: slice = slice(0, 1)) -> None:
+    """Set float32 rows of an accessor (a tightly packed one) in the glb's binary blob to ``value``."""
+    acc = g.accessors[accessor]
+    view = g.bufferViews[acc.bufferView]
+    width = {"SCALAR": 1, "VEC3": 3, "VEC4": 4, "MAT4": 16}[acc.type]
+    blob = bytearray(g.binary_blob())
+    start = (view.byteOffset or 0) + (acc.byteOffset or 0)
+    data = np.frombuffer(blob, np.float32, acc.count * width, start).reshape(acc.count, width).copy()
+    data[rows] = value
+    blob[start: start + data.nbytes] = data.tobytes()
+    g.set_binary_blob(bytes(blob))
+
+
+def _first_channel(g, path: str) -> int:
+    """The output accessor of the first animation channel that drives ``path``."""
+    anim = g.animations[0]
+    ch = next(c for c in anim.channels if c.target.path == path)
+    return anim.samplers[ch.sampler].output
+
+
+def _a_joint(g):
+    return g.nodes[g.skins[0].joints[0]]
+
+
 @pytest.mark.parametrize("break_it, needle", [
     (lambda g: g.skins[0].joints.append(99), "IndexError"),  # a joint that is no node
     (lambda g: setattr(g.nodes[next(i for i, n in enumerate(g.nodes) if n.skin is not None)], "scale",
                        [0.0, 0.0, 0.0]), "Singular"),  # the mesh node flattened to nothing
+    # data that would pose the model at NaN (a session sends the posed vertices to its clients)
+    (lambda g: _overwrite(g, g.skins[0].inverseBindMatrices, np.nan), "inverse bind matrix of joint 0"),
+    (lambda g: _overwrite(g, g.skins[0].inverseBindMatrices, 0.0, slice(1, 2)), "inverse bind matrix of joint 1"),
+    (lambda g: setattr(_a_joint(g), "matrix", [1.0, 0.0, 0.0]), "not 16 finite numbers"),
+    (lambda g: setattr(_a_joint(g), "translation", [0.0, 1.0]), "malformed or non-finite translation"),
+    (lambda g: setattr(_a_joint(g), "rotation", [0.0, 0.0, 0.0, 0.0]), "zero quaternion"),
+    (lambda g: _overwrite(g, _first_channel(g, "translation"), np.inf), "not finite"),
+    (lambda g: _overwrite(g, _first_channel(g, "rotation"), 0.0), "animation 0 rotates by a zero quaternion"),
 ])
 def test_a_broken_skinned_glb_gets_one_line_naming_it(tmp_path, capsys, break_it, needle):
     from lacero_server.cli import main

@@ -161,12 +161,23 @@ def _normalised(values: np.ndarray, dtype) -> np.ndarray:
     return np.maximum(f, -1.0) if info.min < 0 else f
 
 
-def _local_matrix(node) -> tuple[np.ndarray | None, np.ndarray]:
-    """(matrix, trs): a node's 4x4 matrix (column-major in the file) if it has one, and its TRS otherwise."""
-    trs = np.array([*(node.translation or (0.0, 0.0, 0.0)), *(node.rotation or (0.0, 0.0, 0.0, 1.0)),
-                    *(node.scale or (1.0, 1.0, 1.0))], np.float64)
-    if node.matrix is not None and len(node.matrix) == 16:
-        m = np.asarray(node.matrix, np.float64).reshape(4, 4).T
+def _local_matrix(path, index: int, node) -> tuple[np.ndarray | None, np.ndarray]:
+    """(matrix, trs): a node's 4x4 matrix (column-major in the file) if it has one, and its TRS otherwise.
+    MeshError for a transform that is malformed, not finite, or rotates by a zero quaternion."""
+    t, r, sc = node.translation or (0.0, 0.0, 0.0), node.rotation or (0.0, 0.0, 0.0, 1.0), node.scale or (1.0, 1.0, 1.0)
+    try:
+        trs = np.array([*t, *r, *sc], np.float64)
+    except (TypeError, ValueError):
+        trs = np.zeros(0)
+    if (len(t), len(r), len(sc)) != (3, 4, 3) or not np.isfinite(trs).all():
+        raise MeshError(f"{path}: node {index} has a malformed or non-finite translation, rotation or scale")
+    if not np.abs(trs[3:7]).max() > 0:
+        raise MeshError(f"{path}: node {index} rotates by a zero quaternion")
+    if node.matrix is not None:
+        m = np.asarray(node.matrix, np.float64)
+        if m.shape != (16,) or not np.isfinite(m).all():
+            raise MeshError(f"{path}: node {index} has a matrix that is not 16 finite numbers")
+        m = m.reshape(4, 4).T
         if not np.allclose(m, np.eye(4)):
             return m, trs
     return None, trs
@@ -226,7 +237,7 @@ def load_gltf(path: str | Path, gltf=None) -> SkinnedModel:
     node_trs = np.zeros((len(order), 10))
     node_matrix = {}
     for k, i in enumerate(order):
-        m, trs = _local_matrix(nodes[i])
+        m, trs = _local_matrix(path, i, nodes[i])
         node_trs[k] = trs
         if m is not None:
             node_matrix[k] = m
@@ -238,6 +249,12 @@ def load_gltf(path: str | Path, gltf=None) -> SkinnedModel:
         if ibm.shape != (len(joint_nodes), 16):
             raise MeshError(f"{path}: the skin has {len(joint_nodes)} joints but {len(ibm)} inverse bind matrices")
         inverse_bind = ibm.reshape(-1, 4, 4).transpose(0, 2, 1)  # column-major in the file
+        lin = inverse_bind[:, :3, :3]
+        size = np.abs(lin).max(axis=(1, 2)) if np.isfinite(ibm).all() else np.zeros(len(ibm))
+        flat = (size == 0) | (np.abs(np.linalg.det(lin / np.maximum(size, 1e-300)[:, None, None])) < 1e-9)
+        if flat.any():  # a joint could not take its vertices anywhere (and skinning would fill them with NaN)
+            raise MeshError(f"{path}: the inverse bind matrix of joint {int(np.argmax(flat))} is singular or not "
+                            "finite")
     else:
         inverse_bind = np.repeat(np.eye(4)[None], len(joint_nodes), axis=0)
     # the mesh: every triangle primitive
@@ -305,6 +322,11 @@ def load_gltf(path: str | Path, gltf=None) -> SkinnedModel:
             values = values.reshape(len(times), 3, width) if interp == "CUBICSPLINE" else values.reshape(-1, width)
             if len(values) != len(times) or not len(times) or (np.diff(times) < 0).any():
                 raise MeshError(f"{path}: animation {ai} has key times and values that do not match")
+            if not (np.isfinite(times).all() and np.isfinite(values).all()):
+                raise MeshError(f"{path}: animation {ai} has key times or values that are not finite")
+            if ch.target.path == "rotation" and not (np.abs(values[:, 1] if values.ndim == 3 else values).max(
+                    axis=-1) > 0).all():
+                raise MeshError(f"{path}: animation {ai} rotates by a zero quaternion")
             channels.append(Channel(int(rank[ch.target.node]), ch.target.path, interp, times, values))
         model.clips.append(Clip(anim.name or f"clip{ai}", channels))
     return model
