@@ -427,10 +427,21 @@ def test_bad_option_value(capsys, outdir, slab_obj, good_gesture, option, value)
     assert value in line
 
 
-def test_negative_width_as_separate_argument(capsys, outdir, slab_obj, good_gesture):
-    # "--width -1" (two arguments): -1 must be taken as the value, not as an option
-    assert_bad(capsys, ["tear", slab_obj, good_gesture, "--width", "-1"], outdir, "--width", ">= 0")
-    assert_bad(capsys, ["tear", slab_obj, good_gesture, "--open", "-1"], outdir, "--open", ">= 0")
+@pytest.mark.parametrize("value", ["-1", "-1e-300", "-2E-2", "-.5", "-inf", "-1e3"])
+def test_negative_width_as_separate_argument(capsys, outdir, slab_obj, good_gesture, value):
+    # "--width -1e-3" (two arguments): the value must be taken as the value, not as an option (argparse reads
+    # "-1e-3" as one, and said "expected one argument")
+    for option in ("--width", "--open"):
+        line = assert_bad(capsys, ["tear", slab_obj, good_gesture, option, value], outdir, option, ">= 0")
+        assert repr(value) in line, line
+
+
+def test_negative_values_are_attached_to_their_flag_only():
+    from lacero_protocol.cli_args import attach_negative_values
+
+    assert attach_negative_values(["--width", "-1e-3", "-v", "--json", "--d", "-inf", "--", "-5"]) == \
+        ["--width=-1e-3", "-v", "--json", "--d=-inf", "--", "-5"]
+    assert attach_negative_values(["--x=1", "-2", "-3", "-4"]) == ["--x=1", "-2", "-3", "-4"]
 
 
 @pytest.mark.parametrize("name", ["torn.txt", "torn", "torn.gltf"])  # a .gltf would be several files

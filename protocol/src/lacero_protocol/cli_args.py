@@ -7,12 +7,36 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
+import sys
 
 EXIT_BAD_INPUT = 2
 
+#: a negative number as a flag's value, in the forms argparse itself takes for an option (-1e-3, -inf)
+_NEGATIVE = re.compile(r"-(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?|-(?:inf|infinity|nan)", re.IGNORECASE)
+
+
+def attach_negative_values(args: list[str]) -> list[str]:
+    """``--width -1e-3`` as ``--width=-1e-3``: argparse takes only plain negative numbers (``-0.001``) for values,
+    and reads ``-1e-3`` as an unknown option (``expected one argument``), so the flag's own check never runs."""
+    out: list[str] = []
+    for tok in args:
+        prev = out[-1] if out else ""
+        if _NEGATIVE.fullmatch(tok) and prev.startswith("-") and prev != "--" and "=" not in prev \
+                and not _NEGATIVE.fullmatch(prev):
+            out[-1] = f"{prev}={tok}"
+        else:
+            out.append(tok)
+    return out
+
 
 class OneLineParser(argparse.ArgumentParser):
-    """An argparse parser whose errors are one line and exit code 2."""
+    """An argparse parser whose errors are one line and exit code 2, and whose flags take negative values in any
+    form a float has (so a bad one gets the flag's own message)."""
+
+    def parse_known_args(self, args=None, namespace=None):
+        args = sys.argv[1:] if args is None else list(args)
+        return super().parse_known_args(attach_negative_values(args), namespace)
 
     def error(self, message):
         self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
