@@ -173,6 +173,11 @@ def _ply_face_out_of_range(path: Path):
                     "0 0 0\n0.04 0 0\n0 0.04 0\n3 0 1 7\n")
 
 
+def _cut_off_off(path: Path):
+    # the header counts two faces, the file ends after one (trimesh would read the one)
+    path.write_text("OFF\n4 2 0\n0 0 0\n0.04 0 0\n0 0.04 0\n0.04 0.04 0\n3 0 1 3\n")
+
+
 def _tiny_obj(path: Path):
     # squared edge lengths underflow to 0: the tear's tolerances and angle tests would be meaningless
     path.write_text("v 0 0 0\nv 1e-200 0 0\nv 0 1e-200 0\nv 1e-200 1e-200 0\nf 1 2 4\nf 1 4 3\n")
@@ -182,6 +187,7 @@ def _tiny_obj(path: Path):
     ("flat.obj", _flat_obj),
     ("index.ply", _ply_face_out_of_range),
     ("tiny.obj", _tiny_obj),
+    ("cut.off", _cut_off_off),
     ("random.obj", _random_obj),
     ("garbage.ply", _garbage_ply),
     ("truncated.ply", _truncated_ply),

@@ -81,6 +81,8 @@ def load_mesh(path: str | Path) -> LoadedMesh:
         raise MeshError(f"{path}: no such mesh file")
     if path.stat().st_size == 0:
         raise MeshError(f"{path}: the mesh file is empty")
+    if path.suffix.lower() == ".off":
+        check_off_counts(path)
     try:
         loaded = trimesh.load(str(path), process=False)
     except ImportError:  # trimesh reaches for optional decoders when a text file is not valid text
@@ -93,6 +95,27 @@ def load_mesh(path: str | Path) -> LoadedMesh:
         raise
     except Exception as exc:  # numpy and trimesh on malformed data that read without an error
         raise MeshError(f"{path}: cannot use mesh ({type(exc).__name__}: {exc})") from None
+
+
+def check_off_counts(path: Path) -> None:
+    """An OFF file must hold the vertices and faces its header counts: trimesh reads what is there, so a cut-off
+    file would be torn as a smaller mesh without a word. (Binary OFF is left to trimesh.)"""
+    try:
+        text = path.read_text(errors="replace")
+    except OSError as exc:
+        raise MeshError(f"{path}: cannot read mesh ({exc.strerror})") from None
+    lines = [ln.split("#", 1)[0].split() for ln in text.splitlines()]
+    lines = [ln for ln in lines if ln]
+    if not lines or not lines[0][0].upper().endswith("OFF") or "BINARY" in (t.upper() for t in lines[0]):
+        return
+    counts, body = (lines[0][1:], lines[1:]) if len(lines[0]) > 1 else (lines[1] if len(lines) > 1 else [], lines[2:])
+    try:
+        nv, nf = int(counts[0]), int(counts[1])
+    except (IndexError, ValueError):
+        raise MeshError(f"{path}: the OFF header does not give the numbers of vertices and faces") from None
+    if nv < 0 or nf < 0 or len(body) < nv + nf:
+        raise MeshError(f"{path}: the OFF header counts {nv} vertices and {nf} faces, but the file holds "
+                        f"{len(body)} vertex and face lines")
 
 
 #: the sizes (largest extent, in the file's units) a mesh may have: squares and cubes of its edge lengths, which
