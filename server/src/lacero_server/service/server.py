@@ -196,7 +196,8 @@ class Server:
                 make, skin = self._mesh_factory(source)
                 mesh = make()
             except ValueError as exc:  # named as the client named it: the server's own folders are its business
-                self._reply(query, Error("bad_mesh", str(exc).replace(str(source), msg.mesh or ""), key))
+                text = str(exc) if source is None else str(exc).replace(str(source), msg.mesh)
+                self._reply(query, Error("bad_mesh", text, key))
                 return
             if physics.d is not None:
                 try:
