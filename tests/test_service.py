@@ -428,6 +428,16 @@ def test_bad_queries_get_error_replies_and_change_nothing(tmp_path):
             err = raw_error(z, key, payload)
             assert err.code == code, (key, payload[:40], err)
             assert err.ref == key
+        # a client that has not joined may look, but not change the session (PROTOCOL.md, control ops)
+        with lacero_client(z, "good", "stranger") as stranger:
+            for op, fields in (("reset", {}), ("close", {}), ("set_physics", {"stiffness": 0.5}),
+                               ("set_transform", {"transform": IDENTITY}), ("remove_collider", {"name": "x"}),
+                               ("place_collider", {"name": "x", "centre": (0.0, 0.0, 0.0), "radius": 0.01}),
+                               ("play", {}), ("pause", {}), ("seek", {"time": 0.0})):
+                err = expect_error("not_joined", stranger.control, op, **fields)
+                assert "stranger" in err.message and op in err.message
+            assert stranger.control("get_physics").KIND == "physics"
+            assert stranger.control("leave").KIND == "ack"  # (it was never in: nothing to undo)
         # the same through the client
         with lacero_client(z, "nosuch", "a") as ghost:
             expect_error("unknown_session", ghost.snapshot)
@@ -852,6 +862,7 @@ def test_leave_ends_the_stroke(tmp_path):
         c.control("get_physics")  # the worker has handled the poses before this reply
         assert [m for m in collect_deltas(c, 1, timeout=0.5, settle=0.0) if m.KIND == "delta"] == []
         assert (session.seq, session.mesh.version) == (seq, version)
+        expect_error("not_joined", c.control, "reset")  # nor may it change the session otherwise
         # once it joins again, its first pose starts a new stroke: it tears nothing; the next ones tear again
         join_new(c)
         for p in second:

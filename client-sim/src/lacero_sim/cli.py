@@ -57,7 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _open_zenoh(args):
+def _zenoh_config(args):
+    """The zenoh.Config of the flags; raises what zenoh raises for a bad one (an endpoint that is none, say)."""
     import zenoh
 
     from lacero_protocol.zconf import config_entries
@@ -67,7 +68,7 @@ def _open_zenoh(args):
         args.connect = list(getattr(args, "connect_default", []))
     for key, value in config_entries(args):
         conf.insert_json5(key, value)
-    return zenoh.open(conf)
+    return conf
 
 
 def _load_gesture(name: str):
@@ -98,10 +99,18 @@ def run_replay(args) -> tuple[int, dict | None]:
     if args.config and not Path(args.config).is_file():
         print(f"lacero-sim replay: -c {args.config}: no such zenoh configuration file", file=sys.stderr)
         return EXIT_BAD_INPUT, None
+    import zenoh
+
+    from lacero_protocol.zconf import zenoh_error_text
     try:
-        zsession = _open_zenoh(args)
+        conf = _zenoh_config(args)
     except Exception as exc:
-        print(f"lacero-sim replay: cannot open the zenoh session: {exc}", file=sys.stderr)
+        print(f"lacero-sim replay: bad zenoh configuration: {zenoh_error_text(exc)}", file=sys.stderr)
+        return EXIT_BAD_INPUT, None
+    try:
+        zsession = zenoh.open(conf)
+    except Exception as exc:
+        print(f"lacero-sim replay: cannot open the zenoh session: {zenoh_error_text(exc)}", file=sys.stderr)
         return 1, None
     with zsession:
         client = LaceroClient(zsession, args.session, client_id)
@@ -156,6 +165,28 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+READY_TIMEOUT = 900.0  # s: a first start compiles the kernels (276 s measured on two slow cores)
+
+
+def _wait_until_ready(server: subprocess.Popen, log_path: Path, timeout: float) -> bool:
+    """Wait for the server's ``ready`` log line, saying every 30 s that it is still loading; False if the server
+    exits first or the time runs out."""
+    t0 = time.perf_counter()
+    said = 0
+    while time.perf_counter() - t0 < timeout:
+        if "ready:" in log_path.read_text(errors="replace"):
+            return True
+        if server.poll() is not None:
+            return False
+        waited = time.perf_counter() - t0
+        if waited >= said + 30:
+            said += 30
+            print(f"  ... the server is still loading its kernels ({said} s; a first start compiles them)",
+                  flush=True)
+        time.sleep(0.1)
+    return False
+
+
 def cmd_demo(args) -> int:
     """Start ``lacero-server serve`` on a free loopback port, replay against it, stop it."""
     exe = Path(sys.executable).with_name("lacero-server")
@@ -173,7 +204,11 @@ def cmd_demo(args) -> int:
         server = subprocess.Popen([str(exe), "serve", "-l", endpoint, "--idle-timeout", "60"],
                                   stdout=log_file, stderr=subprocess.STDOUT)
         try:
-            common = dict(session="demo", mesh=None, width=args.width, speed=1.0, join_timeout=180.0, json=False,
+            if not _wait_until_ready(server, log_path, READY_TIMEOUT):
+                print(f"lacero-sim demo: the server did not get ready; its log is {log_path}:", file=sys.stderr)
+                print(log_path.read_text(errors="replace")[-2000:], file=sys.stderr)
+                return 1
+            common = dict(session="demo", mesh=None, width=args.width, speed=1.0, join_timeout=30.0, json=False,
                           mode="peer", connect=[endpoint], listen=None, config=None, multicast_scouting=False,
                           _listen_default=[], d=None)
             code, report = run_replay(argparse.Namespace(gesture=args.gesture, client="headset-1", out=None,

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -35,3 +36,17 @@ def config_entries(args) -> list[tuple[str, str]]:
     if listen:
         entries.append(("listen/endpoints", json.dumps(listen)))
     return entries
+
+
+_RUST_PLACE = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")
+
+
+def zenoh_error_text(exc: BaseException) -> str:
+    """A Zenoh error as one line for a person: the message inside Rust's debug text (``Json5Err(Message { msg:
+    "..." })``), without the places in Zenoh's sources it names."""
+    text = str(exc)
+    inner = re.search(r'msg: "((?:[^"\\]|\\.)*)"', text)
+    if inner:
+        text = inner.group(1)
+    text = _RUST_PLACE.sub("", text)
+    return " ".join(text.split()).rstrip(".") or type(exc).__name__

@@ -210,6 +210,8 @@ def cmd_demo(args) -> int:
 
     args.out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    log.info("loading the tear and soft-body kernels: the first start on a machine compiles them (3 to 5 minutes "
+             "on two cores), later starts read them from the cache in about a second")
     cold = warm_up()
     pos, faces = slab()
     mesh = TissueMesh(pos, faces)
@@ -230,7 +232,7 @@ def cmd_serve(args) -> int:
 
     import zenoh
 
-    from lacero_protocol.zconf import config_entries
+    from lacero_protocol.zconf import config_entries, zenoh_error_text
 
     from .service.server import Server, ServerConfig
     from .tear.warmup import freeze_loaded, warm_up
@@ -253,9 +255,11 @@ def cmd_serve(args) -> int:
         for key, value in config_entries(args):
             conf.insert_json5(key, value)
     except Exception as exc:
-        print(f"lacero-server serve: bad zenoh configuration: {exc}", file=sys.stderr)
+        print(f"lacero-server serve: bad zenoh configuration: {zenoh_error_text(exc)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     t0 = time.perf_counter()
+    log.info("loading the tear and soft-body kernels: the first start on a machine compiles them (3 to 5 minutes "
+             "on two cores), later starts read them from the cache in about a second")
     cold = warm_up()
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -263,7 +267,7 @@ def cmd_serve(args) -> int:
     try:
         zsession = zenoh.open(conf)
     except Exception as exc:
-        print(f"lacero-server serve: cannot open the zenoh session: {exc}", file=sys.stderr)
+        print(f"lacero-server serve: cannot open the zenoh session: {zenoh_error_text(exc)}", file=sys.stderr)
         return 1
     with zsession:
         server = Server(zsession, ServerConfig(mesh_roots=roots, max_sessions=args.max_sessions,

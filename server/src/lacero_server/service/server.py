@@ -44,6 +44,9 @@ class ServerConfig:
 
 #: what each query channel of a session takes
 _QUERY_KINDS = {"join": Join, "snapshot": SnapshotRequest, "control": Control}
+#: control ops any client may send (they change nothing, or only the sender's own standing); the others, which
+#: change the session, are its joined clients' alone
+_ANYONE_OPS = frozenset({"leave", "get_physics", "particles", "get_animation"})
 
 
 class _Refused(Exception):
@@ -103,6 +106,10 @@ class Server:
             return
         if channel == "snapshot":
             session.submit(lambda: self._reply(query, session.snapshot()))
+        elif msg.op not in _ANYONE_OPS and msg.client not in session.clients:
+            # (a join admits its client before its reply is sent, so a client that got one is in)
+            self._reply(query, Error("not_joined", f"client {msg.client!r} has not joined session {sid!r}: only its "
+                                     f"clients may {msg.op}", key))
         elif msg.op == "close":
             self._admin.put((self._close, query, sid, msg))
         else:
