@@ -173,6 +173,10 @@ def _ply_face_out_of_range(path: Path):
                     "0 0 0\n0.04 0 0\n0 0.04 0\n3 0 1 7\n")
 
 
+def _obj_face_out_of_range(path: Path):
+    path.write_text("v 0 0 0\nv 0.04 0 0\nv 0 0.04 0\nf 1 2 4\n")
+
+
 def _cut_off_off(path: Path):
     # the header counts two faces, the file ends after one (trimesh would read the one)
     path.write_text("OFF\n4 2 0\n0 0 0\n0.04 0 0\n0 0.04 0\n0.04 0.04 0\n3 0 1 3\n")
@@ -188,6 +192,7 @@ def _tiny_obj(path: Path):
     ("index.ply", _ply_face_out_of_range),
     ("tiny.obj", _tiny_obj),
     ("cut.off", _cut_off_off),
+    ("index.obj", _obj_face_out_of_range),
     ("random.obj", _random_obj),
     ("garbage.ply", _garbage_ply),
     ("truncated.ply", _truncated_ply),
@@ -204,6 +209,12 @@ def test_bad_mesh(capsys, tmp_path, outdir, good_gesture, name, make):
     if make is None:
         assert "no such" in line
     assert mesh.exists() == (make is not None)  # the input is not touched
+
+
+def test_a_device_or_folder_as_the_mesh(capsys, tmp_path, outdir, good_gesture):
+    for mesh in ("/dev/null", tmp_path):
+        line = assert_bad(capsys, ["tear", mesh, good_gesture], outdir, str(mesh))
+        assert "not a mesh file" in line, line
 
 
 def test_missing_gesture_file(capsys, tmp_path, outdir, slab_obj):
@@ -320,6 +331,28 @@ def test_gesture_header_only_tears_nothing(tmp_path, outdir, slab_obj, slab_arra
     assert tear(slab_obj, g, outdir / "torn.obj", report) == 0
     r = json.loads(report.read_text())
     assert r["steps"] == 0 and r["step_ms"] == [] and r["faces_out"] == len(slab_arrays[1])
+
+
+def test_the_header_tool_is_only_the_samples_default(tmp_path, outdir, slab_obj, slab_arrays):
+    """PROTOCOL.md: the header's kind is the default tool of the samples; samples that name the scalpel tear."""
+    header = {**HEADER, "tool": {"kind": "probe", "blade_length": BLADE, "radius": 0.004}}
+    g = write_gesture(tmp_path / "gesture.jsonl", [header, *stroke(tool="scalpel")])
+    report = outdir / "report.json"
+    assert tear(slab_obj, g, outdir / "torn.obj", report) == 0
+    r = json.loads(report.read_text())
+    assert r["steps"] == expected_steps(stroke()) and r["faces_out"] > len(slab_arrays[1])
+
+
+def test_a_gesture_without_scalpel_samples_is_refused(capsys, tmp_path, outdir, slab_obj):
+    header = {**HEADER, "tool": {"kind": "probe", "radius": 0.004}}
+    g = write_gesture(tmp_path / "gesture.jsonl", [header, *stroke()])
+    assert_bad(capsys, ["tear", slab_obj, g], outdir, str(g), "needs scalpel samples", "probe")
+
+
+def test_open_with_a_width_is_refused(capsys, outdir, slab_obj, good_gesture):
+    # a tear with a width has a gap, not lips: --open would do nothing, and the report would say it had
+    assert_bad(capsys, ["tear", slab_obj, good_gesture, "--width", "0.002", "--open", "0.001"], outdir,
+               "--open", "--width")
 
 
 def test_gesture_version_true_is_rejected(capsys, tmp_path, outdir, slab_obj):

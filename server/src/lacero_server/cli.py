@@ -118,10 +118,14 @@ def cmd_tear(args) -> int:
             _check_out(args.report, "--report")
             if args.report.resolve() == args.out.resolve():
                 raise ValueError(f"{args.report}: --report names the same file as --out")
+        if args.open > 0 and args.width > 0:
+            raise ValueError("--open pushes apart the lips of a width-0 tear; a tear with a --width has a gap "
+                             "instead (use one of them)")
         gesture = load(args.gesture)
-        if gesture.tool.kind != "scalpel":
-            raise GestureError(f"{args.gesture}:1: offline tearing needs a scalpel gesture, "
-                               f"got tool kind {gesture.tool.kind!r}")
+        if gesture.samples and not any(smp.tool == "scalpel" for smp in gesture.samples):
+            tools = ", ".join(sorted({smp.tool for smp in gesture.samples}))
+            raise GestureError(f"{args.gesture}: offline tearing needs scalpel samples; this gesture has none "
+                               f"(its samples are a {tools}'s)")
         with _quiet():
             document = skinned_document(args.mesh)
             skinned = document is not None
@@ -144,7 +148,7 @@ def cmd_tear(args) -> int:
         write_all_atomic(files)
     except (MeshError, OSError) as exc:
         return _fail("tear", exc)
-    print(f"torn {args.mesh}: {report['steps']} steps, p50 {report['p50_ms']:.3f} ms, "
+    print(f"torn {args.mesh}: {report['steps']} step{'' if report['steps'] == 1 else 's'}, p50 {report['p50_ms']:.3f} ms, "
           f"p99 {report['p99_ms']:.3f} ms; {report['faces_in']} -> {report['faces_out']} faces; "
           f"wrote {args.out}")
     return 0

@@ -37,8 +37,9 @@ def sample_to_blade(sample: GestureSample, blade_length: float) -> BladeSample:
 def tear_gesture(mesh: TissueMesh, gesture: Gesture, width: float, opening: float = 0.0,
                  cold_start_ms: float = 0.0) -> tuple[TearEngine, dict]:
     """Tear ``mesh`` in place along the scalpel samples of ``gesture``; return the engine and the report."""
-    if gesture.tool.kind != "scalpel" or gesture.tool.blade_length is None:
-        raise ValueError(f"offline tearing needs a scalpel gesture, got tool kind {gesture.tool.kind!r}")
+    scalpel = [s.tool == "scalpel" for s in gesture.samples]
+    if (gesture.samples and not any(scalpel)) or (any(scalpel) and gesture.tool.blade_length is None):
+        raise ValueError("offline tearing needs a gesture with scalpel samples and a blade length")
     vertices_in, faces_in = mesh.vertex_count, mesh.face_count
     engine = TearEngine(mesh, width=width, record_lips=opening > 0)
     blade_length = gesture.tool.blade_length

@@ -78,7 +78,8 @@ def load_mesh(path: str | Path) -> LoadedMesh:
 
     path = Path(path)
     if not path.is_file():
-        raise MeshError(f"{path}: no such mesh file")
+        raise MeshError(f"{path}: " + ("not a mesh file (a folder, device or socket)" if path.exists() else
+                                       "no such mesh file"))
     if path.stat().st_size == 0:
         raise MeshError(f"{path}: the mesh file is empty")
     if path.suffix.lower() == ".off":
@@ -87,6 +88,8 @@ def load_mesh(path: str | Path) -> LoadedMesh:
         loaded = trimesh.load(str(path), process=False)
     except ImportError:  # trimesh reaches for optional decoders when a text file is not valid text
         raise MeshError(f"{path}: cannot read mesh (not a valid {path.suffix or 'mesh'} file)") from None
+    except IndexError:  # trimesh's OBJ reader, on a face naming a vertex the file does not have
+        raise MeshError(f"{path}: cannot read mesh (a face refers to a vertex the file does not have)") from None
     except Exception as exc:  # trimesh raises many kinds for unreadable input
         raise MeshError(f"{path}: cannot read mesh ({type(exc).__name__}: {exc})") from None
     try:
