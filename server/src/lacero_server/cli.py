@@ -148,7 +148,8 @@ def cmd_tear(args) -> int:
         write_all_atomic(files)
     except (MeshError, OSError) as exc:
         return _fail("tear", exc)
-    print(f"torn {args.mesh}: {report['steps']} step{'' if report['steps'] == 1 else 's'}, p50 {report['p50_ms']:.3f} ms, "
+    steps = f"{report['steps']} step{'' if report['steps'] == 1 else 's'}"
+    print(f"torn {args.mesh}: {steps}, p50 {report['p50_ms']:.3f} ms, "
           f"p99 {report['p99_ms']:.3f} ms; {report['faces_in']} -> {report['faces_out']} faces; "
           f"wrote {args.out}")
     return 0
@@ -214,8 +215,8 @@ def cmd_demo(args) -> int:
 
     args.out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    log.info("loading the tear and soft-body kernels: the first start on a machine compiles them (3 to 5 minutes "
-             "on two cores), later starts read them from the cache in about a second")
+    print("loading the tear kernels (the first run on a machine compiles them: 3 to 5 minutes on two cores) ...",
+          flush=True)
     cold = warm_up()
     pos, faces = slab()
     mesh = TissueMesh(pos, faces)
