@@ -77,6 +77,10 @@ def _load_gesture(name: str):
     from . import gestures
     if name in gestures.ALL:
         return load(gestures.path(name))
+    if not Path(name).exists():
+        from lacero_protocol.gesture import GestureError
+        raise GestureError(f"{name}: no such gesture file, and no shipped gesture of that name (shipped: "
+                           f"{', '.join(gestures.ALL)})")
     return load(name)
 
 
@@ -137,7 +141,7 @@ def run_replay(args) -> tuple[int, dict | None]:
 def print_report(report: dict) -> None:
     lat = report["latency_ms"]
     latency = (f"latency p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms, max {lat['max']:.2f} ms"
-               if report["deltas"] else "no scalpel pose, so no pose-to-delta latency")
+               if lat["p50"] is not None else "no scalpel pose answered, so no pose-to-delta latency")
     frames = (f"{report['frames']} frames (mean {report['frame_bytes']['mean']} B, largest "
               f"{report['frame_bytes']['max']} B)" if report["frames"] else "no frames")
     rest = {True: "; the tissue came to rest", False: "; the tissue was still moving when the replay stopped",

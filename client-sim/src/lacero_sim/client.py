@@ -88,6 +88,7 @@ class LaceroClient:
                 return reply
             if reply is not None:
                 raise ProtocolError(f"join answered with {reply.KIND!r}")
+            self.bytes_up -= len(msg.encode())  # unanswered: with no server up yet, Zenoh sent it nowhere
             if time.monotonic() >= deadline:
                 raise TimeoutError(f"no Lacero server answered a join for session {self.session_id!r} "
                                    f"within {wait:g} s")

@@ -173,6 +173,13 @@ class Replayer:
         return len(self.stats.answered) + len(self.covered()) >= len(self.sent)
 
 
+def _percentiles(values) -> dict:
+    """Nearest-rank p50 and p99 in ms, rounded to the microsecond; None for both when there are no values."""
+    if not values:
+        return {"p50": None, "p99": None}
+    return {"p50": round(nearest_rank(values, 50), 3), "p99": round(nearest_rank(values, 99), 3)}
+
+
 def replay(client: LaceroClient, gesture: Gesture, mirror: Mirror, speed: float = 1.0,
            answer_timeout: float = 10.0, settle_timeout: float = 10.0, quiet: float = 0.5) -> tuple[Replayer, dict]:
     """Send the gesture's samples at their recorded times; return the replayer and the report.
@@ -221,12 +228,10 @@ def replay(client: LaceroClient, gesture: Gesture, mirror: Mirror, speed: float 
                         "max": max(st.frame_bytes) if st.frame_bytes else 0,
                         "last": st.frame_bytes[-1] if st.frame_bytes else 0},
         "came_to_rest": came_to_rest,  # no update for `quiet` s after the gesture (None: nothing moved it)
-        "latency_ms": {"p50": round(nearest_rank(lat, 50), 3), "p99": round(nearest_rank(lat, 99), 3),
-                       "max": round(max(lat), 3) if lat else 0.0},
-        "arrival_ms": {"p50": round(nearest_rank(st.arrival_ms, 50), 3),
-                       "p99": round(nearest_rank(st.arrival_ms, 99), 3)},
-        "server_ms": {"p50": round(nearest_rank(st.server_ms, 50), 3),
-                      "p99": round(nearest_rank(st.server_ms, 99), 3)},
+        # (null when no scalpel pose was answered: there was no latency to measure)
+        "latency_ms": {**_percentiles(lat), "max": round(max(lat), 3) if lat else None},
+        "arrival_ms": _percentiles(st.arrival_ms),
+        "server_ms": _percentiles(st.server_ms),
         "bytes_up": client.bytes_up,
         "bytes_down": client.bytes_down,
         "mismatches": st.mismatches,

@@ -113,7 +113,7 @@ def parse_header(obj, where: str) -> ToolSpec:
         raise GestureError(f"{where}: header 'format' must be {FORMAT!r}, got {obj.get('format')!r}")
     version = obj.get("version")
     if type(version) is not int or version != VERSION:
-        raise GestureError(f"{where}: unsupported gesture version {obj.get('version')!r} (this reader knows 1)")
+        raise GestureError(f"{where}: unsupported gesture version {json.dumps(version)} (this reader knows 1)")
     tool = obj.get("tool")
     if not isinstance(tool, dict):
         raise GestureError(f"{where}: header 'tool' must be an object like {{\"kind\": \"scalpel\", ...}}")

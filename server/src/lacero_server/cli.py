@@ -37,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("mesh", type=Path, help="mesh file (obj, ply, stl, off, glb)")
     t.add_argument("gesture", type=Path, help="gesture in JSON Lines (see protocol/PROTOCOL.md)")
     t.add_argument("--width", type=finite_number("--width"), default=0.0,
-                   help="gap width in mesh units (metres); 0 splits along the cut, > 0 removes the gap")
+                   help="gap width in mesh units (metres); 0 splits along the cut, > 0 removes the gap (default 0)")
     t.add_argument("--open", type=finite_number("--open"), default=0.0, metavar="DIST",
                    help="push the lips of a width-0 tear apart by up to DIST each (default 0)")
     t.add_argument("--out", type=Path, required=True, help="torn mesh, written in the format of its suffix")
@@ -63,7 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
     pa.add_argument("mesh", type=Path, help="mesh file (obj, ply, stl, off, glb)")
     pa.add_argument("--d", type=finite_number("--d", strict=True), required=True,
                     help="particle range in mesh units (metres)")
-    pa.add_argument("--repeat", type=int, default=7, help="timed decompositions, median reported (>= 5)")
+    pa.add_argument("--repeat", type=int, default=7, help="timed decompositions, median reported (>= 5; default 7)")
     pa.add_argument("--out", type=Path, help="write the decomposition (seeds, centroids, members) as JSON")
     pa.add_argument("--json", action="store_true", help="print the summary as one JSON object, last line")
 
@@ -195,9 +195,10 @@ def cmd_particles(args) -> int:
     if args.json:
         print(json.dumps(summary))
     else:
+        lo, hi, per = summary["members_min"], summary["members_max"], summary["memberships_per_vertex"]
+        each = f"{lo} vert{'ex' if hi == 1 else 'ices'}" if lo == hi else f"{lo}-{hi} vertices"
         print(f"{summary['vertices']} vertices -> {summary['particles']} particles at d = {args.d:g} "
-              f"({summary['members_min']}-{summary['members_max']} vertices each, "
-              f"{summary['memberships_per_vertex']} particles per vertex on average)")
+              f"({each} each, {per:g} particle{'' if per == 1 else 's'} per vertex on average)")
         print(f"decomposition: median {summary['ms']:.3f} ms over {args.repeat} runs "
               f"(first run {warm_ms:.0f} ms, compile or cache load included)")
     return 0
@@ -221,12 +222,12 @@ def cmd_demo(args) -> int:
     pos, faces = slab()
     mesh = TissueMesh(pos, faces)
     gesture = demo_gesture()
-    (args.out_dir / "demo_gesture.jsonl").write_text(dumps(gesture))
+    (args.out_dir / "offline_gesture.jsonl").write_text(dumps(gesture))
     freeze_loaded()
     _, report = tear_gesture(mesh, gesture, args.width, cold_start_ms=cold)
-    out = args.out_dir / "demo_torn.obj"
+    out = args.out_dir / "offline_torn.obj"
     save_mesh_arrays(mesh, out)
-    (args.out_dir / "demo_report.json").write_text(json.dumps(report, indent=1) + "\n")
+    (args.out_dir / "offline_report.json").write_text(json.dumps(report, indent=1) + "\n")
     print(summarize_tear(report, mesh, gesture, out, time.perf_counter() - t0))
     return 0
 

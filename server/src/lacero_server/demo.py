@@ -18,15 +18,19 @@ BLADE_LENGTH = 0.02
 
 
 def demo_gesture(rate_hz: float = 90.0, speed: float = 0.18, depth: float = 0.004) -> Gesture:
-    """A gently curved stroke 9 cm long over the top of the default slab: a hand moving ``speed`` m/s sampled
-    at ``rate_hz``, the blade tip ``depth`` below the surface, lifted at both ends."""
-    length = 0.09
-    n = int(round(length / (speed / rate_hz))) + 1
+    """A gently curved stroke over the top of the default slab, 9 cm across (y = 0.012 sin(2 pi x / 0.09), about
+    10.4 cm of path): a hand moving ``speed`` m/s along it, sampled at ``rate_hz`` (equal steps of path), the
+    blade tip ``depth`` below the surface, lifted at both ends."""
+    x = np.linspace(-0.045, 0.045, 4001)
+    y = 0.012 * np.sin(2 * np.pi * x / 0.09)
+    arc = np.r_[0.0, np.cumsum(np.hypot(np.diff(x), np.diff(y)))]
+    n = int(round(arc[-1] / (speed / rate_hz))) + 1
+    at = np.linspace(0.0, arc[-1], n)
+    xs, ys = np.interp(at, arc, x), np.interp(at, arc, y)
     samples = [GestureSample(0.0, (-0.05, 0.0, 0.01), UPRIGHT, False, "scalpel")]
     for i in range(n):
-        x = -0.045 + length * i / (n - 1)
-        y = 0.012 * math.sin(2 * math.pi * x / 0.09)
-        samples.append(GestureSample((i + 1) / rate_hz, (x, y, -depth), UPRIGHT, True, "scalpel"))
+        samples.append(GestureSample((i + 1) / rate_hz, (float(xs[i]), float(ys[i]), -depth), UPRIGHT, True,
+                                     "scalpel"))
     samples.append(GestureSample((n + 1) / rate_hz, (0.05, 0.0, 0.01), UPRIGHT, False, "scalpel"))
     return Gesture(ToolSpec("scalpel", BLADE_LENGTH), tuple(samples))
 
@@ -56,22 +60,26 @@ def summarize_tear(report: dict, mesh: TissueMesh, gesture: Gesture, out: Path, 
     nborder, nloops = boundary_loops(faces)
     active = [s for s in gesture.samples if s.active]
     travel = sum(math.dist(a.p, b.p) for a, b in zip(active, active[1:]))
+    speed = travel / max(active[-1].t - active[0].t, 1e-9)
+    rate = (len(active) - 1) / max(active[-1].t - active[0].t, 1e-9)
     lines = [
         "Lacero offline tear demo",
         f"  tissue   built-in slab of skin, 12 x 8 x 1.5 cm, {report['vertices_in']} vertices, "
         f"{report['faces_in']} faces (closed surface)",
-        f"  gesture  curved scalpel stroke, {travel * 100:.1f} cm at 18 cm/s sampled at 90 Hz "
+        f"  gesture  curved scalpel stroke, {travel * 100:.1f} cm at {speed * 100:.0f} cm/s sampled at {rate:.0f} Hz "
         f"({report['steps']} steps of ~{1000 * travel / max(report['steps'], 1):.1f} mm), "
         f"width {report['width'] * 1000:.1f} mm",
         f"  result   {report['faces_out']} faces, {report['vertices_out']} vertices; the tear is "
-        f"{nloops} opening(s) bounded by {nborder} edges; every other edge still has two faces",
+        f"{nloops} opening{'' if nloops == 1 else 's'} bounded by {nborder} edges; every other edge still has "
+        "two faces",
         f"  timing   per step p50 {report['p50_ms']:.3f} ms, p99 {report['p99_ms']:.3f} ms, "
         f"max {report['max_ms']:.3f} ms (the paper: 10 ms average on a laptop CPU); "
         f"compile/cache load {report['cold_start_ms']:.0f} ms",
         f"  defects  {report['defects']} (chord walks that gave up; 0 is expected)",
-        f"  machine  {platform.machine()} {platform.processor() or ''} python {platform.python_version()}".rstrip(),
+        "  machine  " + " ".join(x for x in (platform.machine(), platform.processor(), "python",
+                                             platform.python_version()) if x),
         f"  wrote    {out}  (open it in any mesh viewer: MeshLab, Blender, or an online OBJ viewer)",
-        f"           {out.parent / 'demo_gesture.jsonl'} (the gesture), {out.parent / 'demo_report.json'} "
+        f"           {out.parent / 'offline_gesture.jsonl'} (the gesture), {out.parent / 'offline_report.json'} "
         f"(the full report)",
         f"  done in {seconds:.1f} s",
     ]
