@@ -43,15 +43,16 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def finite_number(name: str, minimum: float = 0.0, strict: bool = False):
-    """An argparse type: a finite float >= minimum (> minimum when ``strict``), errors naming ``name``."""
+    """An argparse type: a finite float >= minimum (> minimum when ``strict``). Its errors follow argparse's
+    "argument NAME:", which names the flag (``name`` is kept for callers that use the type outside argparse)."""
     op = ">" if strict else ">="
 
     def parse(text: str) -> float:
         try:
             v = float(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+            raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
         if not math.isfinite(v) or v < minimum or (strict and v == minimum):
-            raise argparse.ArgumentTypeError(f"{name} must be a finite number {op} {minimum:g}, got {text!r}")
+            raise argparse.ArgumentTypeError(f"must be a finite number {op} {minimum:g}, got {text!r}")
         return v
     return parse
