@@ -8,11 +8,15 @@ seeds 0 .. --seeds - 1 (skipped when ``<repo>/../shared/models`` is absent), and
 (2 mm), creased box (both widths) and thin plate (width 0), seeds 100 .. 100 + --generated-seeds - 1.
 
 Counts after a whole run move by a few either way with any change to the engine, since one changed step
-changes every later one. So the figure here is per step: the faces under 1 degree among the faces each step's
-record writes. With ``--base REV``, each step is also torn by REV's engine (a copy of ``lacero_server`` from
-git, renamed ``lacero_base``, with its own numba cache under ``~/.cache/lacero/bench_slivers/``) from the same
-state, a deep copy of the working tree's engine just before the step; the two counts are then compared step by
-step. The first run for a REV compiles its kernels (3-5 minutes on two cores).
+changes every later one. So the main figure here is per step: the faces under 1 degree among the faces each
+step's record writes (a later step often cuts such a face again). The contract itself is about the output, so
+each case also gives the faces under 1 degree left at the end of its runs beyond the input's
+(``left_in_output``), and how many runs left any (``runs_left_with_any``).
+
+With ``--base REV``, each step is also torn by REV's engine (a copy of ``lacero_server`` from git, renamed
+``lacero_base``, with its own numba cache under ``~/.cache/lacero/bench_slivers/``) from the same state, a deep
+copy of the working tree's engine just before the step; the two counts are then compared step by step. The
+first run for a REV compiles its kernels (3-5 minutes on two cores).
 
 The JSON lists, under ``steps``, each step that wrote such a face or (with ``--base``) differs from REV's: its
 case, seed, ``sample`` (the index of its blade sample among the run's, from 0; each stroke's first sample tears
@@ -127,7 +131,10 @@ def run(pos, faces, rng, width, base_engine=None) -> dict:
                 differ += nb != n
                 worse += n > nb
         engine.end_stroke()
-    out = {"steps": steps, "slivers_written": here}
+    m = engine.mesh
+    extra = sliver_count(m.vertex_pos, m.face_vert[m.alive_faces()]) - sliver_count(pos, faces)
+    out = {"steps": steps, "slivers_written": here, "left_in_output": max(extra, 0),
+           "runs_left_with_any": int(extra > 0)}
     if base_engine is not None:
         out.update(base_slivers_written=base, steps_differing=differ, steps_worse=worse)
     return out, listed
@@ -185,12 +192,13 @@ def main() -> int:
     total = {k: sum(row.get(k, 0) for row in rows.values()) for k in next(iter(rows.values()))}
     res = {"bench": "slivers", "machine": mach, "base": sha, "cases": rows, "total": total, "steps": listed,
            "bench_seconds": round(time.perf_counter() - t0, 1)}
-    head = ["case", "runs", "steps", "faces < 1 deg written"] + (["by base", "steps differing", "steps worse"]
-                                                                 if sha else [])
+    head = ["case", "runs", "steps", "faces < 1 deg written", "left in the output (runs)"] + (
+        ["by base", "steps differing", "steps worse"] if sha else [])
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
     for key, row in [*rows.items(), ("total", total)]:
-        cells = [key, row["runs"], row["steps"], row["slivers_written"]]
+        cells = [key, row["runs"], row["steps"], row["slivers_written"],
+                 f"{row['left_in_output']} ({row['runs_left_with_any']})"]
         if sha:
             cells += [row["base_slivers_written"], row["steps_differing"], row["steps_worse"]]
         print("| " + " | ".join(str(c) for c in cells) + " |")
