@@ -173,6 +173,11 @@ def _ply_face_out_of_range(path: Path):
                     "0 0 0\n0.04 0 0\n0 0.04 0\n3 0 1 7\n")
 
 
+def _off_cut_mid_line(path: Path):
+    # every line is there, but the last face was cut off after its second index
+    path.write_text("OFF\n4 2 0\n0 0 0\n0.04 0 0\n0 0.04 0\n0.04 0.04 0\n3 0 1 3\n3 0 3\n")
+
+
 def _obj_face_out_of_range(path: Path):
     path.write_text("v 0 0 0\nv 0.04 0 0\nv 0 0.04 0\nf 1 2 4\n")
 
@@ -193,6 +198,7 @@ def _tiny_obj(path: Path):
     ("tiny.obj", _tiny_obj),
     ("cut.off", _cut_off_off),
     ("index.obj", _obj_face_out_of_range),
+    ("cut_line.off", _off_cut_mid_line),
     ("random.obj", _random_obj),
     ("garbage.ply", _garbage_ply),
     ("truncated.ply", _truncated_ply),

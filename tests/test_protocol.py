@@ -358,3 +358,34 @@ def test_protocol_package_needs_only_numpy_and_msgpack():
             "bad = [m for m in sys.modules if m.split('.')[0] in ('numba', 'trimesh', 'zenoh', 'lacero_server')]; "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+@pytest.mark.parametrize("endpoint, needle", [
+    ("tcp/127.0.0.1:notaport", "whole number"), ("tcp/127.0.0.1:99999", "whole number"),
+    ("tcp/127.0.0.1:0", "whole number"), ("tcp/[::1", "host:port"), ("udp/127.0.0.1", "host:port"),
+    ("foo", "<protocol>/<address>"), ("tcp/", "<protocol>/<address>"), ("", "<protocol>/<address>"),
+])
+def test_endpoints_are_checked_before_zenoh_takes_them(endpoint, needle):
+    """Zenoh takes tcp/127.0.0.1:notaport and then never connects: the flags are checked first."""
+    from lacero_protocol.zconf import check_endpoint
+
+    with pytest.raises(ValueError, match=needle) as err:
+        check_endpoint("-e", endpoint)
+    assert repr(endpoint) in str(err.value) and "-e" in str(err.value)
+
+
+def test_good_endpoints_pass():
+    from lacero_protocol.zconf import check_endpoint
+
+    for ep in ("tcp/127.0.0.1:7447", "tcp/[::1]:7447", "tcp/localhost:1", "udp/10.0.0.1:7447#iface=lo",
+               "tcp/127.0.0.1:7447?prio=1", "unixsock-stream/tmp/sock", "serial//dev/ttyUSB0#baudrate=9600"):
+        assert check_endpoint("-e", ep) == ep
+    assert check_endpoint("-l", "tcp/127.0.0.1:0", listen=True)  # any free port, to listen on
+
+
+def test_a_bad_endpoint_is_bad_input_for_the_simulated_headset(capsys):
+    from lacero_sim.cli import main
+
+    assert main(["replay", "straight", "-e", "tcp/127.0.0.1:notaport", "--join-timeout", "1"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and "tcp/127.0.0.1:notaport" in err[0] and "port" in err[0]

@@ -530,13 +530,25 @@ def test_mesh_paths(tmp_path):
                 assert_mirror_equals_server(mirror, srv.sessions[sid])
                 assert srv.sessions[sid].mesh.version > 0  # the sphere tore
         assert set(srv.sessions) == {"ball", "alias"}
+        # a reader's message that names the server's folder (trimesh's, for a glTF buffer outside it) does not
+        (root / "evil.gltf").write_text(json.dumps({
+            "asset": {"version": "2.0"}, "buffers": [{"uri": "../outside/x.bin", "byteLength": 36}],
+            "bufferViews": [{"buffer": 0, "byteLength": 36}], "accessors": [
+                {"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3", "max": [1, 1, 0],
+                 "min": [0, 0, 0]}], "meshes": [{"primitives": [{"attributes": {"POSITION": 0}}]}],
+            "nodes": [{"mesh": 0}], "scenes": [{"nodes": [0]}], "scene": 0}))
+        (outside / "x.bin").write_bytes(np.array([0, 0, 0, 1, 0, 0, 0, 1, 0], np.float32).tobytes())
+        with lacero_client(z, "evil", "a") as c:
+            err = expect_error("bad_mesh", c.join, str(root / "evil.gltf"), 0.0, BLADE, wait=10.0)
+            assert str(root / "evil.gltf") in err.message and "the mesh folder" in err.message, err.message
+            assert str(root) not in err.message.replace(str(root / "evil.gltf"), ""), err.message
         # a session's tissue is its creator's: joining it with another mesh (or none) is refused, the same file
         # under another name (the symbolic link) is the same tissue
         with lacero_client(z, "ball", "b") as c:
             ball.export(root / "other.obj")
             for other in (str(root / "other.obj"), None):
                 err = expect_error("bad_mesh", c.join, other, 0.0, BLADE, wait=10.0)
-                assert "holds 'ball.obj'" in err.message, err.message
+                assert "holds another mesh ('ball.obj', as its creator named it)" in err.message, err.message
                 assert str(root) not in err.message.replace(other or "", ""), err.message
             assert "b" not in srv.sessions["ball"].clients
             assert c.join(str(root / "alias.obj"), 0.0, BLADE, wait=10.0).session == "ball"
@@ -838,6 +850,19 @@ def test_poses_of_a_client_not_joined_or_out_of_order_are_refused(tmp_path):
         join_new(eve)
         eve.send_pose(pose("eve", 1, (xs[0], 0.0005, -0.004)))
         assert [(d.client, d.pose_seq) for d in collect_deltas(c, 1)] == [("eve", 1)]
+
+
+def test_a_control_sent_right_after_a_leave_is_refused(tmp_path):
+    """The membership check runs on the session's worker, after a leave queued before it: a client that sends
+    leave and, without waiting for the ack, reset is refused, and no reset goes out."""
+    with running_server(tmp_path) as (srv, ep), client_session(ep) as z, lacero_client(z, "lr", "a") as c:
+        join_new(c)
+        for _ in range(10):
+            pending = z.get(keys.control("lr"), payload=Control("a", "leave").encode(), timeout=5.0)
+            expect_error("not_joined", c.control, "reset")
+            assert [decode(r.ok.payload.to_bytes()).KIND for r in pending] == ["ack"]
+            join_new(c)
+        assert srv.sessions["lr"].seq == 0  # a reset would have published a delta
 
 
 def test_leave_ends_the_stroke(tmp_path):

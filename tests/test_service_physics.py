@@ -172,6 +172,29 @@ def test_probe_pushes_the_surface_in_and_it_springs_back(tmp_path):
         np.testing.assert_array_equal(session.mesh.vertex_pos[:n][drawn], session.soft.rest_v[:n][drawn])
 
 
+@pytest.mark.parametrize("tool", ["grabber", "probe"])
+def test_a_client_that_leaves_lets_go(tmp_path, tool):
+    """A client that leaves while it holds the tissue (or presses it) can send no pose to let go: the leave lets
+    go for it, and the tissue springs back to rest."""
+    with running_server(tmp_path) as (srv, ep), client_session(ep) as z, lacero_client(z, "let", "hs") as c:
+        c.join(None, 0.0, BLADE, wait=10.0)
+        session = srv.sessions["let"]
+        top = np.array([0.0, 0.0, 0.0005 if tool == "grabber" else 0.004])
+        for seq in range(1, 41):
+            lift = [0.0, 0.0, 0.015 * seq / 40] if tool == "grabber" else [0.0, 0.0, -0.006 * seq / 40]
+            c.send_pose(tool_pose("hs", seq, tool, top + lift, radius=0.008 if tool == "probe" else 0.004))
+            time.sleep(1 / 90)
+        wait_idle(session)
+        n = session.mesh.vertex_count
+        drawn = session.soft.ref[:n] > 0
+        moved = np.abs(session.mesh.vertex_pos[:n][drawn] - session.soft.rest_v[:n][drawn]).max()
+        assert moved > 0.002, moved  # it holds the tissue
+        c.control("leave")
+        at_rest(session)
+        assert not session.grabbers and not session.probes
+        np.testing.assert_array_equal(session.mesh.vertex_pos[:n][drawn], session.soft.rest_v[:n][drawn])
+
+
 def test_grab_in_the_air_holds_nothing_and_unknown_tools_change_nothing(tmp_path):
     with running_server(tmp_path) as (srv, ep), client_session(ep) as z, lacero_client(z, "air", "hs") as c:
         c.join(None, 0.0, BLADE, wait=10.0)

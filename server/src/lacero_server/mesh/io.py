@@ -119,6 +119,14 @@ def check_off_counts(path: Path) -> None:
     if nv < 0 or nf < 0 or len(body) < nv + nf:
         raise MeshError(f"{path}: the OFF header counts {nv} vertices and {nf} faces, but the file holds "
                         f"{len(body)} vertex and face lines")
+    for k, line in enumerate(body[: nv + nf]):  # a file cut off inside a line: a line short of its numbers
+        if k < nv:
+            short = len(line) < 3
+        else:
+            short = not line[0].isdigit() or len(line) < 1 + int(line[0])
+        if short:
+            what = f"vertex {k}" if k < nv else f"face {k - nv}"
+            raise MeshError(f"{path}: OFF {what} is cut short ({' '.join(line)!r})")
 
 
 #: the sizes (largest extent, in the file's units) a mesh may have: squares and cubes of its edge lengths, which

@@ -67,7 +67,8 @@ class Server:
         self.roots = [Path(os.path.realpath(r)) for r in config.mesh_roots]
         self.sessions: dict[str, Session] = {}
         self._publishers: dict[str, zenoh.Publisher] = {}
-        self._sources: dict[str, Path | None] = {}  # the mesh file each session was made from (None: default)
+        # per session: the mesh file it was made from and the name its creator gave it (None, None: the default)
+        self._sources: dict[str, tuple[Path | None, str | None]] = {}
         self._lock = threading.Lock()
         self._admin: queue.Queue = queue.Queue()
         self._stop = threading.Event()
@@ -106,13 +107,8 @@ class Server:
             return
         if channel == "snapshot":
             session.submit(lambda: self._reply(query, session.snapshot()))
-        elif msg.op not in _ANYONE_OPS and msg.client not in session.clients:
-            # (a join admits its client before its reply is sent, so a client that got one is in)
-            self._reply(query, Error("not_joined", f"client {msg.client!r} has not joined session {sid!r}: only its "
-                                     f"clients may {msg.op}", key))
-        elif msg.op == "close":
-            self._admin.put((self._close, query, sid, msg))
         else:
+            # on the session's worker, in the order the queries came: a leave sent just before is done first
             session.submit(lambda: self._control(query, session, msg))
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
@@ -182,10 +178,11 @@ class Server:
             return
         with self._lock:
             session = self.sessions.get(sid)
-        if session is not None and self._sources.get(sid) != source:
+        if session is not None and self._sources.get(sid, (None, None))[0] != source:
             # the session's tissue is its creator's: a joiner naming another mesh would draw one it did not ask for
-            held = self._sources.get(sid)
-            held = "the default tissue" if held is None else repr(held.name)
+            held = self._sources.get(sid, (None, None))[1]
+            held = "the default tissue" if held is None else f"another mesh ({Path(held).name!r}, as its creator " \
+                "named it)"
             wanted = "the default tissue" if msg.mesh is None else repr(msg.mesh)
             self._reply(query, Error("bad_mesh", f"session {sid!r} holds {held}, not {wanted}", key))
             return
@@ -203,8 +200,7 @@ class Server:
                 make, skin = self._mesh_factory(source)
                 mesh = make()
             except ValueError as exc:  # named as the client named it: the server's own folders are its business
-                text = str(exc) if source is None else str(exc).replace(str(source), msg.mesh)
-                self._reply(query, Error("bad_mesh", text, key))
+                self._reply(query, Error("bad_mesh", self._public(str(exc), source, msg.mesh), key))
                 return
             if physics.d is not None:
                 try:
@@ -223,7 +219,7 @@ class Server:
             with self._lock:
                 self.sessions[sid] = session
                 self._publishers[sid] = pub
-                self._sources[sid] = source
+                self._sources[sid] = (source, msg.mesh)
             log.info("session %s created for %s (%s, %d vertices, width %g)", sid, msg.client,
                      msg.mesh or "default tissue", mesh.vertex_count, msg.width)
 
@@ -233,6 +229,16 @@ class Server:
                                       session.mesh.vertex_count, session.face_count,
                                       tuple(session.transform.ravel())))
         session.submit(joined)
+
+    def _public(self, text: str, source: Path | None, name: str | None) -> str:
+        """An error's text as a client may see it: the mesh as the client named it, and the server's mesh folders
+        (which a reader's message may name, e.g. trimesh's for a glTF buffer outside them) as 'the mesh folder'."""
+        mark = "\0mesh\0"
+        if source is not None and name:
+            text = text.replace(str(source), mark)
+        for root in sorted(self.roots, key=lambda r: -len(str(r))):
+            text = text.replace(str(root), "the mesh folder")
+        return text.replace(mark, name or "")
 
     def _mesh_factory(self, path: Path | None):
         """(a function making the session's tissue mesh afresh, (skinned model, placement) or None), from a path
@@ -258,6 +264,13 @@ class Server:
     def _control(self, query, session: Session, msg: Control) -> None:
         key = str(query.key_expr)
         reply = None
+        if msg.op not in _ANYONE_OPS and msg.client not in session.clients:
+            self._reply(query, Error("not_joined", f"client {msg.client!r} has not joined session {session.id!r}: "
+                                     f"only its clients may {msg.op}", key))
+            return
+        if msg.op == "close":  # the admin worker removes sessions
+            self._admin.put((self._close, query, session.id, msg))
+            return
         try:
             if msg.op == "leave":
                 session.dismiss(msg.client)

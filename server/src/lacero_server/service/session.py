@@ -286,10 +286,15 @@ class Session:
         self.pose_seqs[client] = -1
 
     def dismiss(self, client: str) -> None:
-        """A client leaves: its stroke ends, and its later poses are refused until it joins again."""
+        """A client leaves: its stroke ends, its grabber or probe lets go (it could send no pose to release
+        them), and its later poses are refused until it joins again."""
         self.clients.discard(client)
         self.pose_seqs.pop(client, None)
         self.engine.end_stroke(client)
+        held = self.grabbers.pop(client, None) is not None
+        self.soft.release(client)
+        if held or self.probes.pop(client, None) is not None:
+            self.wake()  # the tissue springs back
 
     def handle_pose(self, pose: Pose, received: float | None = None) -> Error | None:
         """Tear for one pose and publish its delta (active poses only). Returns an error, or None.
