@@ -472,7 +472,7 @@ def test_bad_option_value(capsys, outdir, slab_obj, good_gesture, option, value)
     assert value in line
 
 
-@pytest.mark.parametrize("value", ["-1", "-1e-300", "-2E-2", "-.5", "-inf", "-1e3"])
+@pytest.mark.parametrize("value", ["-1", "-1e-300", "-2E-2", "-.5", "-inf", "-1e3", "-1_0"])
 def test_negative_width_as_separate_argument(capsys, outdir, slab_obj, good_gesture, value):
     # "--width -1e-3" (two arguments): the value must be taken as the value, not as an option (argparse reads
     # "-1e-3" as one, and said "expected one argument")

@@ -502,13 +502,14 @@ def test_mesh_paths(tmp_path):
         system = [f for f in ("/etc/hostname", "/etc/passwd") if Path(f).is_file()]
         bad = [str(root / "missing.obj"), *system, str(root / "escape.obj"),
                str(root / ".." / "outside" / "ball.obj"), str(sibling / "ball.obj"), str(root / "sub"),
-               str(root / "garbage.obj"), str(root), str(root / "junk.obj")]
+               str(root / "garbage.obj"), str(root), str(root / "junk.obj"), "", "ball\0.obj"]
         for i, mesh in enumerate(bad):
             with lacero_client(z, f"bad{i}", "a") as c:
                 err = expect_error("bad_mesh", c.join, mesh, 0.0, BLADE, wait=10.0)
                 assert err.ref == keys.join(f"bad{i}")
                 # the error names the mesh as the client did, and no folder of the server's it did not name
                 assert mesh in err.message or repr(mesh) in err.message, err.message
+                assert mesh or "empty" in err.message
                 assert str(outside) not in err.message.replace(mesh, ""), err.message
                 assert "junk" not in mesh or "garbage" not in err.message, err.message  # not where a link leads
         assert srv.sessions == {}

@@ -13,7 +13,8 @@ import sys
 EXIT_BAD_INPUT = 2
 
 #: a negative number as a flag's value, in the forms argparse itself takes for an option (-1e-3, -inf)
-_NEGATIVE = re.compile(r"-(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?|-(?:inf|infinity|nan)", re.IGNORECASE)
+_NEGATIVE = re.compile(r"-(?:\d[\d_]*\.?[\d_]*|\.\d[\d_]*)(?:[eE][-+]?\d[\d_]*)?|-(?:inf|infinity|nan)",
+                       re.IGNORECASE)  # (float() takes digits grouped by _, as -1_000.5)
 
 
 def attach_negative_values(args: list[str]) -> list[str]:

@@ -159,6 +159,10 @@ class Server:
 
     def resolve_mesh(self, name: str) -> Path:
         """A mesh path the server may read: inside a mesh root after resolving symbolic links."""
+        if not name:
+            raise ValueError("the mesh name is empty (nil names the built-in default tissue)")
+        if "\0" in name:
+            raise ValueError(f"mesh {name[:80]!r}: a file name cannot hold a NUL character")
         try:
             path = Path(os.path.realpath(name))
             if not any(path == r or r in path.parents for r in self.roots):
