@@ -82,13 +82,14 @@ class LaceroClient:
         """Create or join the session, retrying for up to ``wait`` seconds while no server answers."""
         deadline = time.monotonic() + wait
         msg = Join(self.client_id, mesh, width, blade_length, d)
+        size = len(msg.encode())
         while True:
             reply = self.request(keys.join(self.session_id), msg, timeout=min(2.0, max(0.1, wait)))
             if isinstance(reply, Joined):
                 return reply
             if reply is not None:
                 raise ProtocolError(f"join answered with {reply.KIND!r}")
-            self.bytes_up -= len(msg.encode())  # unanswered: with no server up yet, Zenoh sent it nowhere
+            self.bytes_up -= size  # unanswered: with no server up yet, Zenoh sent it nowhere
             if time.monotonic() >= deadline:
                 raise TimeoutError(f"no Lacero server answered a join for session {self.session_id!r} "
                                    f"within {wait:g} s")

@@ -104,7 +104,7 @@ def cmd_tear(args) -> int:
     from lacero_protocol.gesture import GestureError, load
 
     from .mesh.io import MeshError, encode_mesh, load_mesh, write_all_atomic
-    from .offline import tear_gesture
+    from .offline import check_tearable, tear_gesture
     from .skin.glbio import encode_skinned, load_skinned, skinned_document
     from .tear.warmup import freeze_loaded, warm_up
 
@@ -122,10 +122,10 @@ def cmd_tear(args) -> int:
             raise ValueError("--open pushes apart the lips of a width-0 tear; a tear with a --width has a gap "
                              "instead (use one of them)")
         gesture = load(args.gesture)
-        if gesture.samples and not any(smp.tool == "scalpel" for smp in gesture.samples):
-            tools = ", ".join(sorted({smp.tool for smp in gesture.samples}))
-            raise GestureError(f"{args.gesture}: offline tearing needs scalpel samples; this gesture has none "
-                               f"(its samples are a {tools}'s)")
+        try:
+            check_tearable(gesture)
+        except ValueError as exc:
+            raise GestureError(f"{args.gesture}: {exc}") from None
         with _quiet():
             document = skinned_document(args.mesh)
             skinned = document is not None

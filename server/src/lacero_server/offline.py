@@ -34,12 +34,21 @@ def sample_to_blade(sample: GestureSample, blade_length: float) -> BladeSample:
     return BladeSample(tip, end, sample.active)
 
 
+def check_tearable(gesture: Gesture) -> None:
+    """ValueError unless the gesture can be torn offline: scalpel samples with a blade length (a gesture without
+    samples tears nothing, and is fine)."""
+    tools = {s.tool for s in gesture.samples}
+    if tools and "scalpel" not in tools:
+        raise ValueError(f"offline tearing needs scalpel samples; this gesture has none (its samples are a "
+                         f"{', '.join(sorted(tools))}'s)")
+    if "scalpel" in tools and gesture.tool.blade_length is None:
+        raise ValueError("offline tearing needs the scalpel's blade length")
+
+
 def tear_gesture(mesh: TissueMesh, gesture: Gesture, width: float, opening: float = 0.0,
                  cold_start_ms: float = 0.0) -> tuple[TearEngine, dict]:
     """Tear ``mesh`` in place along the scalpel samples of ``gesture``; return the engine and the report."""
-    scalpel = [s.tool == "scalpel" for s in gesture.samples]
-    if (gesture.samples and not any(scalpel)) or (any(scalpel) and gesture.tool.blade_length is None):
-        raise ValueError("offline tearing needs a gesture with scalpel samples and a blade length")
+    check_tearable(gesture)
     vertices_in, faces_in = mesh.vertex_count, mesh.face_count
     engine = TearEngine(mesh, width=width, record_lips=opening > 0)
     blade_length = gesture.tool.blade_length

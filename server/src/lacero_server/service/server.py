@@ -182,11 +182,11 @@ class Server:
             return
         with self._lock:
             session = self.sessions.get(sid)
-        if session is not None and self._sources.get(sid, (None, None))[0] != source:
+        held_path, held_name = self._sources.get(sid, (None, None))
+        if session is not None and held_path != source:
             # the session's tissue is its creator's: a joiner naming another mesh would draw one it did not ask for
-            held = self._sources.get(sid, (None, None))[1]
-            held = "the default tissue" if held is None else f"another mesh ({Path(held).name!r}, as its creator " \
-                "named it)"
+            held = "the default tissue" if held_name is None else f"another mesh ({Path(held_name).name!r}, as its " \
+                "creator named it)"
             wanted = "the default tissue" if msg.mesh is None else repr(msg.mesh)
             self._reply(query, Error("bad_mesh", f"session {sid!r} holds {held}, not {wanted}", key))
             return

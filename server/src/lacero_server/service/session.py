@@ -291,10 +291,15 @@ class Session:
         self.clients.discard(client)
         self.pose_seqs.pop(client, None)
         self.engine.end_stroke(client)
-        held = self.grabbers.pop(client, None) is not None
-        self.soft.release(client)
-        if held or self.probes.pop(client, None) is not None:
+        if self._let_go(client):
             self.wake()  # the tissue springs back
+
+    def _let_go(self, client: str) -> bool:
+        """Release whatever grabber or probe ``client`` holds; whether it held one."""
+        held = self.grabbers.pop(client, None) is not None
+        held = self.probes.pop(client, None) is not None or held
+        self.soft.release(client)
+        return held
 
     def handle_pose(self, pose: Pose, received: float | None = None) -> Error | None:
         """Tear for one pose and publish its delta (active poses only). Returns an error, or None.
@@ -331,9 +336,7 @@ class Session:
             self.engine.end_stroke(pose.client)
             self._tool_pose(pose, np.array(p_mesh))
             return None
-        self.grabbers.pop(pose.client, None)
-        self.probes.pop(pose.client, None)
-        self.soft.release(pose.client)
+        self._let_go(pose.client)
         if not pose.active:
             self.engine.end_stroke(pose.client)
             return None
