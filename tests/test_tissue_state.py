@@ -75,8 +75,8 @@ def test_compiled_apply_and_reservation_match_their_twins(seed):
         live = np.flatnonzero(twin_alive)
         assert np.array_equal(mesh.face_vert[live], twin_fv[live])
         assert np.array_equal(mesh.vertex_pos[: mesh.vertex_count], twin_pos[: mesh.vertex_count])
-        assert mesh._free[: mesh._nfree].tolist() == twin_free  # the stack, entry for entry
-        deepest = max(deepest, mesh._nfree)
+        assert mesh.free_stack[: mesh.nfree].tolist() == twin_free  # the stack, entry for entry
+        deepest = max(deepest, mesh.nfree)
     assert mesh.face_capacity > 12 and deepest > 3  # it grew, and slots were freed and taken again
 
 
@@ -117,7 +117,7 @@ def test_a_freed_slot_is_taken_again_before_a_fresh_one():
     gone = ChangeRecord(1, np.zeros(0, np.int32), np.zeros((0, 3)), np.array([1], np.int32),
                         np.zeros(0, np.int32), np.zeros((0, 3), np.int32), np.zeros(0, np.int32), np.zeros((0, 3, 3)))
     mesh.apply(gone)
-    assert mesh._free[: mesh._nfree].tolist() == [1]
+    assert mesh.free_stack[: mesh.nfree].tolist() == [1]
     assert mesh.reserve_faces(2, np.zeros(0, np.int32)).tolist() == [1, 3]
 
 
@@ -160,3 +160,85 @@ def test_compiled_numbering_matches_its_twin(seed):
     for g, w in zip(got, want):
         assert g.dtype == w.dtype and np.array_equal(g, w)
     assert np.array_equal(face_origin, want_origin)
+
+
+def random_plan(rng, mesh: TissueMesh, cap: int = 64):
+    """Output buffers as plan_step leaves them (longer than its counts; rows past them are garbage): removed
+    live faces, new vertices numbered -k-1, written faces over old and new vertices with their roots among the
+    removed faces, lips. Returns (buffers, nnew, nout, nrem, nlip)."""
+    alive = mesh.alive_faces()
+    nrem = int(rng.integers(1, min(len(alive), 6) + 1))
+    nnew, nout, nlip = int(rng.integers(0, 5)), int(rng.integers(0, 12)), int(rng.integers(0, 4))
+    out_removed = rng.integers(-9, 9, cap).astype(np.int64)
+    out_removed[:nrem] = rng.choice(alive, nrem, replace=False)
+    out_vpos = rng.normal(size=(cap, 3))
+    old = rng.integers(0, mesh.vertex_count, (cap, 3))
+    new = -rng.integers(1, nnew + 1, (cap, 3)) if nnew else old
+    out_fvert = np.where(rng.random((cap, 3)) < 0.4, new, old).astype(np.int64)
+    out_froot = rng.choice(out_removed[:nrem], cap).astype(np.int64)
+    out_fbary = rng.random((4 * cap, 3, 3))
+    out_lip_v = np.where(rng.random(cap) < 0.5, new[:, 0], old[:, 0]).astype(np.int64)
+    return (out_vpos, out_fvert, out_froot, out_fbary, out_removed, out_lip_v), nnew, nout, nrem, nlip
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_engines_one_call_commit_is_reserve_number_apply_and_insert(seed):
+    """commit_plan (one compiled call) gives the record, the mesh, the free stack, the face origins and the grid
+    that TissueMesh.reserve_faces, number_kernel, TissueMesh.apply and FaceGrid.insert give one after the other,
+    also when the mesh, its free stack and the origins must grow first (small capacity), and with corner
+    attributes (interpolated after the topology is in)."""
+    from lacero_server.tear.engine import commit_plan, number_kernel
+    from lacero_server.tear.grid import FaceGrid
+
+    rng = np.random.default_rng(seed)
+    pos = rng.normal(size=(12, 3))
+    faces = rng.integers(0, 12, size=(10, 3))
+    attrs = {"uv": rng.random((10, 3, 2)), "colour": rng.random((10, 3, 4)).astype(np.float32)}
+    fused, twin = TissueMesh(pos, faces, attrs, spare=0.2), TissueMesh(pos, faces, attrs, spare=0.2)
+    grids = [FaceGrid(m.vertex_pos, m.face_vert, m.face_alive, cell=0.5) for m in (fused, twin)]
+    origins = [np.arange(fused.face_capacity, dtype=np.int32) for _ in range(2)]
+    grew = deepest = 0
+    for _ in range(120):
+        buffers, nnew, nout, nrem, nlip = random_plan(rng, twin)
+        out_vpos, out_fvert, out_froot, out_fbary, out_removed, out_lip_v = buffers
+        cap_before = fused.face_capacity
+        record, root_corners, removed_corners, lip_slots, origins[0] = commit_plan(
+            fused, grids[0], origins[0], *buffers, nnew, nout, nrem, nlip)
+        grew += fused.face_capacity > cap_before
+        # the twin, step by step (as the engine did before commit_kernel)
+        removed = out_removed[:nrem].astype(np.int32)
+        fids = twin.reserve_faces(nout, removed)
+        if twin.face_high + nout > len(origins[1]):
+            grown = np.arange(max(twin.face_high + nout, twin.face_capacity), dtype=np.int32)
+            grown[: len(origins[1])] = origins[1]
+            origins[1] = grown
+        base = twin.vertex_count - 1
+        want = (np.empty((nout, 3), np.int32), np.empty(nout, np.int32), np.empty((nout, 3), np.int32),
+                np.empty((nrem, 3), np.int32), np.empty(nlip, np.int32))
+        number_kernel(out_fvert, out_froot, out_lip_v, base, twin.face_vert, removed, origins[1], fids, *want)
+        twin_record = ChangeRecord(twin.version + 1, np.arange(base + 1, base + 1 + nnew, dtype=np.int32),
+                                   out_vpos[:nnew].copy(), removed, fids, want[0], want[1], out_fbary[:nout].copy())
+        twin.apply(twin_record)
+        grids[1].insert(twin.vertex_pos, twin.face_vert, twin.face_alive, fids)
+        for name in ("version", "vertex_ids", "vertex_pos", "face_removed", "face_ids", "face_vert", "face_root",
+                     "face_bary"):
+            got, expect = getattr(record, name), getattr(twin_record, name)
+            assert np.array_equal(got, expect) and np.asarray(got).dtype == np.asarray(expect).dtype, name
+        for got, expect in zip((root_corners, removed_corners, lip_slots), want[2:]):
+            assert np.array_equal(got, expect)
+        n = twin.face_high
+        assert (fused.vertex_count, fused.face_high, fused.version) == (twin.vertex_count, n, twin.version)
+        assert np.array_equal(fused.vertex_pos[: fused.vertex_count], twin.vertex_pos[: twin.vertex_count])
+        assert np.array_equal(fused.face_alive[:n], twin.face_alive[:n])
+        live = fused.alive_faces()
+        assert np.array_equal(fused.face_vert[live], twin.face_vert[live])
+        for name in attrs:
+            assert np.array_equal(fused.corner_attr[name][live], twin.corner_attr[name][live])
+        assert fused.free_stack[: fused.nfree].tolist() == twin.free_stack[: twin.nfree].tolist()
+        deepest = max(deepest, fused.nfree)
+        assert np.array_equal(origins[0][:n], origins[1][:n])
+        a, b = grids  # the same faces entered in the same order: the same tables
+        assert a.nentries == b.nentries and np.array_equal(a.cells, b.cells) and np.array_equal(a.head, b.head)
+        assert np.array_equal(a.entry_face[: a.nentries], b.entry_face[: b.nentries])
+        assert np.array_equal(a.entry_next[: a.nentries], b.entry_next[: b.nentries])
+    assert grew >= 2 and deepest > 3  # it grew, and slots were freed and taken again

@@ -20,8 +20,8 @@ ENTRY_POINTS = (digest.term_sum, kernels.plan_step, grid.grid_insert, grid.grid_
                 soft_kernels.update_pairs, soft_kernels.tear_update, soft_kernels.physics_step, soft_kernels.blend,
                 frames.moved_vertices, pose.pose_kernel, pose.skin_kernel, soft_kernels.follow_rest,
                 tissue.skin_kernel, tissue.corner_kernel, tissue.corner_write_kernel, pose.max_distance,
-                tissue.reserve_kernel, tissue.apply_kernel, engine.number_kernel, digest.change_kernel,
-                plan.plan_tear, plan.plan_need)
+                tissue.reserve_kernel, tissue.apply_kernel, engine.number_kernel, engine.commit_kernel,
+                digest.change_kernel, plan.plan_tear, plan.plan_need)
 
 
 def test_a_session_after_warm_up_compiles_nothing_new():

@@ -3,10 +3,12 @@
 Topology is welded (one vertex per position), so UV seams and normal creases are not tears. Attributes that a
 file splits vertices for (normals, UVs, skin weights, colours) live per face corner: ``corner_attr[name]`` has
 shape (face_capacity, 3, k). Faces have an alive mask and a free list; vertices are never freed (a vertex that
-no face references is simply not drawn). The state changes only by :meth:`TissueMesh.apply` of a
-:class:`~lacero_protocol.change.ChangeRecord`, which also interpolates every corner attribute of new faces
-with the record's barycentric coordinates; skin influences are kept per vertex (a new vertex's from its first
-written corner, and every written corner takes its vertex's). Every change bumps ``version``.
+no face references is simply not drawn). The state changes only by applying a
+:class:`~lacero_protocol.change.ChangeRecord`: :meth:`TissueMesh.apply`, or the tear engine's one compiled
+commit of the records it makes (the same :func:`apply_kernel`, then :meth:`TissueMesh.applied`). Applying a
+record also interpolates every corner attribute of new faces with the record's barycentric coordinates; skin
+influences are kept per vertex (a new vertex's from its first written corner, and every written corner takes
+its vertex's). Every change bumps ``version``.
 """
 
 from __future__ import annotations
@@ -32,6 +34,8 @@ class TissueMesh:
         face_alive: bool (face_capacity,).
         corner_attr: dict name -> float array (face_capacity, 3, k).
         version: topology version, bumped by every change.
+        free_stack, nfree: face slots freed by earlier changes, ``free_stack[:nfree]`` (an entry whose slot is
+            alive again is skipped lazily); read and written by :func:`reserve_kernel` and :func:`apply_kernel`.
     """
 
     def __init__(self, vertex_pos, face_vert, corner_attr=None, spare: float = 1.0):
@@ -56,9 +60,8 @@ class TissueMesh:
         self.face_alive = np.zeros(fcap, np.bool_)
         self.face_alive[:nf] = True
         self.face_high = nf  # slots [face_high, capacity) have never been used
-        # a stack of face slots freed by earlier changes (an entry whose slot is alive again is skipped lazily)
-        self._free = np.empty(max(16, fcap // 8), np.int32)
-        self._nfree = 0
+        self.free_stack = np.empty(max(16, fcap // 8), np.int32)
+        self.nfree = 0
         self.corner_attr: dict[str, np.ndarray] = {}
         for name, values in (corner_attr or {}).items():
             values = np.asarray(values)
@@ -132,7 +135,7 @@ class TissueMesh:
         """Slots for ``n`` new faces: first the slots ``freed`` by the same change, then old free slots, then
         fresh ones at the end."""
         out = np.empty(n, np.int32)
-        self._nfree = reserve_kernel(np.ascontiguousarray(freed, np.int32), self._free, self._nfree,
+        self.nfree = reserve_kernel(np.ascontiguousarray(freed, np.int32), self.free_stack, self.nfree,
                                      self.face_alive, self.face_high, out)
         return out
 
@@ -140,41 +143,62 @@ class TissueMesh:
 
     def apply(self, record: ChangeRecord) -> None:
         """Apply a change record: the only way the mesh changes."""
-        # Attributes of written faces come from their roots as they were before the change. Float attributes
-        # are interpolated and written in one compiled pass once the arrays have room (below); the others now.
-        new_attr = {}
-        in_place = [name for name, arr in self.corner_attr.items() if _in_place(name, arr)]
-        if len(record.face_ids) and len(in_place) < len(self.corner_attr):
-            rest = {name: arr for name, arr in self.corner_attr.items() if name not in in_place}
-            new_attr = interpolate_corner_attributes(rest, record.face_root, record.face_bary)
-        if self._nfree + len(record.face_removed) > len(self._free):
-            grown = np.empty(2 * (self._nfree + len(record.face_removed)), np.int32)
-            grown[: self._nfree] = self._free[: self._nfree]
-            self._free = grown
-        # the topology as apply_topology has it (one compiled pass); removed slots that were not written
-        # again go on the free stack. The kernel writes nothing while the arrays are too small for the record.
+        # the topology as apply_topology has it (one compiled pass); removed slots that were not written again
+        # go on the free stack. The kernel writes nothing while the arrays are too small for the record.
         c = np.ascontiguousarray
         rec = (c(record.vertex_ids, np.int32), c(record.vertex_pos, np.float64), c(record.face_removed, np.int32),
                c(record.face_ids, np.int32), c(record.face_vert, np.int32))
+        self.make_room(0, 0, self.nfree + len(record.face_removed))
         while True:
-            nfree, nv, nf = apply_kernel(*rec, self.vertex_pos, self.face_vert, self.face_alive, self._free,
-                                         self._nfree)
+            nfree, nv, nf = apply_kernel(*rec, self.vertex_pos, self.face_vert, self.face_alive, self.free_stack,
+                                         self.nfree)
             if nfree >= 0:
                 break
-            if nv > self.vertex_capacity:
-                self._grow_vertices(nv)
-            if nf > self.face_capacity:
-                self._grow_faces(nf)
-        self._nfree = nfree
-        if in_place and len(record.face_ids):
-            root, bary = np.ascontiguousarray(record.face_root, np.int64), np.ascontiguousarray(record.face_bary)
-            ids = rec[3]
-            for name in in_place:
-                corner_write_kernel(self.corner_attr[name], root, bary, name in UNIT_ATTRIBUTES, ids)
-        if self._skin is not None and len(record.face_ids):
-            self._skin_per_vertex(record, new_attr)
-        for name, values in new_attr.items():
-            self.corner_attr[name][record.face_ids] = values
+            self.make_room(nv, nf, 0)
+        self.applied(record, nfree, nv, nf)
+
+    def make_room(self, vertices: int, faces: int, free: int) -> None:
+        """Grow the arrays to hold ``vertices`` vertex slots and ``faces`` face slots, and the free stack to hold
+        ``free`` entries (doubling, so that growth is rare; nothing is lost)."""
+        if vertices > self.vertex_capacity:
+            self._grow_vertices(vertices)
+        if faces > self.face_capacity:
+            self._grow_faces(faces)
+        if free > len(self.free_stack):
+            grown = np.empty(2 * free, np.int32)
+            grown[: self.nfree] = self.free_stack[: self.nfree]
+            self.free_stack = grown
+
+    def applied(self, record: ChangeRecord, nfree: int, nv: int, nf: int) -> None:
+        """The rest of :meth:`apply` once ``record``'s topology is in the arrays, with :func:`apply_kernel`'s
+        results (the free stack's new size, the vertex and face slots the record needs): the written faces'
+        corner attributes and the counts. The tear engine applies its records' topology inside its own
+        compiled call (:func:`~lacero_server.tear.engine.commit_kernel`, with :func:`apply_kernel`) and then
+        calls this, so both take the same path."""
+        if len(record.face_ids):
+            # Attributes of written faces come from their roots as they were before the change (the topology
+            # pass writes no attribute): float ones interpolated and written in one compiled pass each, the
+            # others (skin influences, other types) interpolated first and then written.
+            root = bary = None
+            new_attr = {}
+            for name, arr in self.corner_attr.items():
+                if not _in_place(name, arr):
+                    new_attr = interpolate_corner_attributes(
+                        {k: v for k, v in self.corner_attr.items() if not _in_place(k, v)}, record.face_root,
+                        record.face_bary)
+                    break
+            ids = np.ascontiguousarray(record.face_ids, np.int32)
+            for name, arr in self.corner_attr.items():
+                if _in_place(name, arr):
+                    if root is None:
+                        root = np.ascontiguousarray(record.face_root, np.int64)
+                        bary = np.ascontiguousarray(record.face_bary)
+                    corner_write_kernel(arr, root, bary, name in UNIT_ATTRIBUTES, ids)
+            if self._skin is not None:
+                self._skin_per_vertex(record, new_attr)
+            for name, values in new_attr.items():
+                self.corner_attr[name][record.face_ids] = values
+        self.nfree = nfree
         self.vertex_count = max(self.vertex_count, nv)
         self.face_high = max(self.face_high, nf)
         self.version = record.version

@@ -1,10 +1,11 @@
 """The tear engine: blade samples in, change records out.
 
 Each step plans the change in one compiled call (:func:`plan_tear`: the blade's cut pieces, the candidate
-faces near them from a :class:`FaceGrid`, and the :func:`plan_step` kernel) into preallocated buffers, reserves
-slots for the new vertices and faces, and applies the resulting :class:`ChangeRecord` to the
-:class:`TissueMesh` (the only way the mesh changes). The grid is then told about the new faces. A step costs in
-proportion to the torn region, not to the mesh.
+faces near them from a :class:`FaceGrid`, and the :func:`plan_step` kernel) into preallocated buffers, then
+makes the plan its :class:`ChangeRecord` and applies it to the :class:`TissueMesh` (the only way the mesh
+changes) in a second one (:func:`commit_kernel`: slots reserved, the record numbered, its topology applied and
+its faces entered in the grid). The mesh then interpolates the corner attributes of the written faces. A step
+costs in proportion to the torn region, not to the mesh.
 """
 
 from __future__ import annotations
@@ -20,12 +21,13 @@ from numba import njit
 
 from lacero_protocol.change import ChangeRecord
 
-from ..mesh.tissue import SKIN_JOINTS, SKIN_WEIGHTS, UNIT_ATTRIBUTES, TissueMesh
+from ..mesh import tissue
+from ..mesh.tissue import SKIN_JOINTS, SKIN_WEIGHTS, UNIT_ATTRIBUTES, TissueMesh, apply_kernel, reserve_kernel
 from ..tolerances import Tolerances
-from . import kernels
+from . import grid, kernels
 from .blade import NO_PREV, BoxEnd, PieceBuffers, new_box_end
-from .grid import FaceGrid
-from .plan import CAND_FULL, N_INFO, NO_SWEEP, OUT_MIN, PLAN_NEED, PLAN_STATUS, PLANNED, plan_tear
+from .grid import FaceGrid, grid_insert
+from .plan import CAND_FULL, N_INFO, NO_SWEEP, OUT_MIN, PLAN_NEED, PLAN_STATUS, PLANNED, flush_if_stale, plan_tear
 
 log = logging.getLogger(__name__)
 
@@ -234,25 +236,9 @@ class TearEngine:
         self.defects += defects
         if nout == 0 and nrem == 0:
             return StepResult(ChangeRecord.empty(m.version), defects)
-        base = m.vertex_count - 1  # the kernel numbers its k-th new vertex -k-1; it goes to slot base + 1 + k
-        removed = self._out_removed[:nrem].astype(np.int32)
-        fids = m.reserve_faces(nout, removed)
-        if m.face_high + nout > len(self._origin):  # the slots may lie beyond the mesh's capacity until applied
-            grown = np.arange(max(m.face_high + nout, m.face_capacity), dtype=np.int32)
-            grown[: len(self._origin)] = self._origin
-            self._origin = grown
-        # the record's arrays are its own (it outlives the step's buffers); made here, since a kernel's
-        # returned arrays cost about 2 us each to box, and filled by number_kernel
-        vids = np.arange(base + 1, base + 1 + nnew, dtype=np.int32)
-        vpos = self._out_vpos[:nnew].copy()
-        fbary = self._out_fbary[:nout].copy()
-        fv, froot, root_corners = np.empty((nout, 3), np.int32), np.empty(nout, np.int32), np.empty((nout, 3), np.int32)
-        removed_corners, lip_slots = np.empty((nrem, 3), np.int32), np.empty(nlip, np.int32)
-        number_kernel(self._out_fvert, self._out_froot, self._out_lip_v, base, m.face_vert, removed, self._origin,
-                      fids, fv, froot, root_corners, removed_corners, lip_slots)
-        record = ChangeRecord(m.version + 1, vids, vpos, removed, fids, fv, froot, fbary)
-        m.apply(record)
-        self.grid.insert(m.vertex_pos, m.face_vert, m.face_alive, fids)
+        record, root_corners, removed_corners, lip_slots, self._origin = commit_plan(
+            m, self.grid, self._origin, self._out_vpos, self._out_fvert, self._out_froot, self._out_fbary,
+            self._out_removed, self._out_lip_v, nnew, nout, nrem, nlip)
         lip_dirs = _NO_LIPS[1]
         if nlip:
             lip_dirs = self._out_lip_dir[:nlip].copy()
@@ -345,6 +331,90 @@ def number_kernel(out_fvert, out_froot, out_lip_v, base, face_vert, removed, fac
         lip_slots[i] = _slot(out_lip_v[i], base)
 
 
+def commit_plan(m: TissueMesh, g: FaceGrid, origin, out_vpos, out_fvert, out_froot, out_fbary, out_removed,
+                out_lip_v, nnew: int, nout: int, nrem: int, nlip: int):
+    """Make a plan (the output buffers of :func:`plan_step`, with its counts) the change record and apply it to
+    ``m``, entering its faces in ``g``: :func:`commit_kernel`, after growing the mesh when it has too little
+    room, then the mesh's attributes (:meth:`TissueMesh.applied`). ``origin`` is the input face of each face
+    slot (grown, when the faces grew, into the array returned). Returns (record, root_corners, removed_corners,
+    lip_slots, origin)."""
+    # The record's arrays are its own (it outlives the step's buffers); made here, since a kernel's returned
+    # arrays cost about 2 us each to box, and filled by commit_kernel, which also applies the record's
+    # topology and enters its faces in the grid: one compiled call for what took four and their glue.
+    vids, vpos, removed, fids = (np.empty(nnew, np.int32), np.empty((nnew, 3)), np.empty(nrem, np.int32),
+                                 np.empty(nout, np.int32))
+    fv, froot, fbary = np.empty((nout, 3), np.int32), np.empty(nout, np.int32), np.empty((nout, 3, 3))
+    root_corners, removed_corners = np.empty((nout, 3), np.int32), np.empty((nrem, 3), np.int32)
+    lip_slots = np.empty(nlip, np.int32)
+    while True:
+        status, nfree, nv, nf, nentries = commit_kernel(
+            out_vpos, out_fvert, out_froot, out_fbary, out_removed, out_lip_v, m.vertex_pos, m.face_vert,
+            m.face_alive, m.free_stack, m.nfree, m.vertex_count, m.face_high, origin, g.origin, g.inv_cell, g.head,
+            g.entry_face, g.entry_next, g.nentries, g.cells, vids, vpos, removed, fids, fv, froot, fbary,
+            root_corners, removed_corners, lip_slots)
+        if status == COMMITTED:
+            break
+        # too little room (nothing was changed): grow what was short and commit again
+        m.make_room(nv, nf, nfree)
+        if nf > len(origin):
+            grown = np.arange(max(nf, m.face_capacity), dtype=np.int32)
+            grown[: len(origin)] = origin
+            origin = grown
+    record = ChangeRecord(m.version + 1, vids, vpos, removed, fids, fv, froot, fbary)
+    m.applied(record, nfree, nv, nf)
+    g.entered(nentries, m.vertex_pos, m.face_vert, m.face_alive)
+    return record, root_corners, removed_corners, lip_slots, origin
+
+
+#: commit_kernel's status: the record is made and applied, or (nothing changed) the mesh needs more room
+COMMITTED = 0
+NEED_ROOM = 1
+
+
+@njit(cache=True, nogil=True)
+def commit_kernel(out_vpos, out_fvert, out_froot, out_fbary, out_removed, out_lip_v, vertex_pos, face_vert,
+                  face_alive, free, nfree, vertex_count, face_high, face_origin, grid_origin, inv_cell, head,
+                  entry_face, entry_next, nentries, cells, vids, vpos, removed, fids, fv, froot, fbary, root_corners,
+                  removed_corners, lip_slots):
+    """A planned step made into its change record and applied, in one pass: the record's arrays (``vids`` ..
+    ``fbary``; their lengths are the plan's counts) with the slots :func:`reserve_kernel` gives and the
+    numbering of :func:`number_kernel` (which also fills ``root_corners``, ``removed_corners``, ``lip_slots``
+    and ``face_origin``), then the record applied by :func:`apply_kernel`, then its faces entered in the grid
+    by :func:`grid_insert`. The same three kernels :meth:`TissueMesh.reserve_faces`, :meth:`TissueMesh.apply`
+    and :meth:`FaceGrid.insert` call, without the glue between them.
+
+    Returns (status, free stack size, vertex slots needed, face slots needed, grid entries or -1 for a full
+    pool). With NEED_ROOM nothing was changed: the arrays (vertices, faces, ``face_origin``, the free stack)
+    must first hold the sizes returned."""
+    nnew, nrem, nout = vids.shape[0], removed.shape[0], fids.shape[0]
+    for i in range(nrem):
+        removed[i] = out_removed[i]
+    nfree_left = reserve_kernel(removed, free, nfree, face_alive, face_high, fids)
+    nv = vertex_count + nnew
+    nf = face_high
+    for i in range(nout):
+        nf = max(nf, fids[i] + 1)
+    if nv > vertex_pos.shape[0] or nf > face_vert.shape[0] or nf > face_origin.shape[0] \
+            or nfree_left + nrem > free.shape[0]:
+        return NEED_ROOM, nfree_left + nrem, nv, nf, nentries
+    base = vertex_count - 1  # the plan numbers its k-th new vertex -k-1; it goes to slot base + 1 + k
+    for k in range(nnew):
+        vids[k] = vertex_count + k
+        for c in range(3):
+            vpos[k, c] = out_vpos[k, c]
+    for i in range(nout):
+        for c in range(3):
+            for r in range(3):
+                fbary[i, c, r] = out_fbary[i, c, r]
+    number_kernel(out_fvert, out_froot, out_lip_v, base, face_vert, removed, face_origin, fids, fv, froot,
+                  root_corners, removed_corners, lip_slots)
+    nfree_out, nv, nf = apply_kernel(vids, vpos, removed, fids, fv, vertex_pos, face_vert, face_alive, free,
+                                     nfree_left)
+    n = grid_insert(vertex_pos, face_vert, fids, grid_origin, inv_cell, head, entry_face, entry_next, nentries,
+                    cells)
+    return COMMITTED, nfree_out, nv, nf, n
+
+
 def timed_steps(engine: TearEngine, samples) -> list[float]:
     """Run samples through the engine; return the wall time of each tearing step in milliseconds."""
     times = []
@@ -357,3 +427,7 @@ def timed_steps(engine: TearEngine, samples) -> list[float]:
             times.append(dt)
         prev_active = s.active
     return times
+
+
+# commit_kernel's cache holds the code of the kernels it calls in those two files (see flush_if_stale)
+flush_if_stale(commit_kernel, [tissue.__file__, grid.__file__])

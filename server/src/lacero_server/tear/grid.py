@@ -178,12 +178,18 @@ class FaceGrid:
         self.nentries = n
 
     def insert(self, vertex_pos, face_vert, face_alive, faces) -> None:
+        n = grid_insert(vertex_pos, face_vert, faces, self.origin, self.inv_cell, self.head,
+                        self.entry_face, self.entry_next, self.nentries, self.cells)
+        self.entered(n, vertex_pos, face_vert, face_alive)
+
+    def entered(self, n: int, vertex_pos, face_vert, face_alive) -> None:
+        """Take the result ``n`` of a :func:`grid_insert` into this grid's tables (the caller's, or one made in
+        another compiled call, as the tear engine's): the new entry count, or -1 (the pool was full: rebuild).
+        The query stamps grow with the face arrays."""
         if len(self.stamp) < face_vert.shape[0]:
             grown = np.zeros(face_vert.shape[0], np.int64)
             grown[: len(self.stamp)] = self.stamp
             self.stamp = grown
-        n = grid_insert(vertex_pos, face_vert, faces, self.origin, self.inv_cell, self.head,
-                        self.entry_face, self.entry_next, self.nentries, self.cells)
         if n < 0:
             self.rebuild(vertex_pos, face_vert, face_alive)
         else:
