@@ -926,18 +926,28 @@ def test_close(tmp_path):
 
 
 def test_idle_session_expires(tmp_path):
+    """A session expires when none of its clients has sent anything for the idle timeout: a joined client's
+    inactive poses keep one alive; a stranger's poses (refused) and snapshot requests do not."""
     with running_server(tmp_path, idle_timeout=1.0) as (srv, ep), client_session(ep) as z, \
-            lacero_client(z, "idle", "a") as c, lacero_client(z, "busy", "b") as cb:
+            lacero_client(z, "idle", "a") as c, lacero_client(z, "busy", "b") as cb, \
+            lacero_client(z, "idle", "stranger") as cs:
         join_new(c)
         join_new(cb)
         t0 = time.monotonic()
         stop = threading.Event()
+        strangers = []
 
-        def keep_alive():  # inactive poses: no tear, but activity
+        def keep_alive():  # inactive poses: no tear, but activity; the stranger's do nothing
             i = 0
             while not stop.wait(0.2):
                 i += 1
                 cb.send_pose(pose("b", i, (0.0, 0.0, 0.01), active=False))
+                cs.send_pose(pose("stranger", i, (0.0, 0.0, 0.01), active=False))
+                if "idle" in srv.sessions:
+                    try:
+                        strangers.append(cs.snapshot().session)
+                    except Exception:  # the session expired between the check and the request
+                        pass
         with ThreadPoolExecutor(1) as pool:
             fut = pool.submit(keep_alive)
             try:
@@ -949,6 +959,7 @@ def test_idle_session_expires(tmp_path):
                 stop.set()
             fut.result(timeout=5)
         assert 1.0 <= gone <= 3.0, gone
+        assert strangers and set(strangers) == {"idle"}  # the stranger was served, and still it expired
         expect_error("unknown_session", c.snapshot)
         wait_for(lambda: "busy" not in srv.sessions, 6, "the other session to expire once idle", step=0.05)
         assert cb.deltas.empty()

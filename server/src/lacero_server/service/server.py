@@ -106,7 +106,7 @@ class Server:
             self._reply(query, Error("unknown_session", f"no session {sid!r} on this server", key))
             return
         if channel == "snapshot":
-            session.submit(lambda: self._reply(query, session.snapshot()))
+            session.submit(lambda: self._snapshot(query, session, msg))
         else:
             # on the session's worker, in the order the queries came: a leave sent just before is done first
             session.submit(lambda: self._control(query, session, msg))
@@ -265,10 +265,17 @@ class Server:
         # the corner attributes a client draws with; a scene's node bookkeeping stays with the file
         return loaded.mesh.maker(("uv", "normal")), None
 
+    def _snapshot(self, query, session: Session, msg: SnapshotRequest) -> None:
+        if msg.client in session.clients:
+            session.touch()
+        self._reply(query, session.snapshot())
+
     def _control(self, query, session: Session, msg: Control) -> None:
         key = str(query.key_expr)
         reply = None
-        if msg.op not in _ANYONE_OPS and msg.client not in session.clients:
+        if msg.client in session.clients:
+            session.touch()
+        elif msg.op not in _ANYONE_OPS:
             self._reply(query, Error("not_joined", f"client {msg.client!r} has not joined session {session.id!r}: "
                                      f"only its clients may {msg.op}", key))
             return

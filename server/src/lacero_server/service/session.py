@@ -174,8 +174,12 @@ class Session:
 
     def submit(self, fn: Callable[[], None]) -> None:
         """Run ``fn`` on this session's worker, after everything submitted before it."""
-        self.last_activity = time.monotonic()
         self._queue.put(fn)
+
+    def touch(self) -> None:
+        """A joined client did something (a join, a pose taken, a control op or a snapshot request of its own):
+        the session is not idle. Nothing else counts, so a stranger's refused poses cannot keep it alive."""
+        self.last_activity = time.monotonic()
 
     def stop(self) -> None:
         self._queue.put(None)
@@ -284,6 +288,7 @@ class Session:
         self.clients.add(client)
         self.blades[client] = self.blade_length if blade_length is None else blade_length
         self.pose_seqs[client] = -1
+        self.touch()
 
     def dismiss(self, client: str) -> None:
         """A client leaves: its stroke ends, its grabber or probe lets go (it could send no pose to release
@@ -332,6 +337,7 @@ class Session:
             return Error("bad_pose", f"pose {pose.seq} of {pose.client} has a radius of {pose.radius:g} m, more than "
                          f"{self.limits.max_pose_distance:g} tissue sizes", f"pose/{pose.seq}")
         self.pose_seqs[pose.client] = pose.seq  # taken: a refused pose leaves everything as it was
+        self.touch()
         if pose.tool != "scalpel":
             self.engine.end_stroke(pose.client)
             self._tool_pose(pose, np.array(p_mesh))
