@@ -421,6 +421,12 @@ def test_bad_queries_get_error_replies_and_change_nothing(tmp_path):
             ("lacero/v1/session/not.an.id/join", Join("x").encode(), "bad_request"),
             ("lacero/v1/session/good/teleport", Join("x").encode(), "bad_request"),  # no such channel
             (keys.delta("good"), Join("x").encode(), "bad_request"),  # a channel, but not one to query
+            # keys deeper or shallower than a channel's get an answer too (they got none: a client waited it out)
+            (keys.control("good") + "/extra", Control("a", "reset").encode(), "bad_request"),
+            (keys.join("fresh") + "/a/b", Join("x").encode(), "bad_request"),
+            (keys.pose("good", "a"), Join("x").encode(), "bad_request"),
+            ("lacero/v1/session/good", Join("x").encode(), "bad_request"),
+            ("lacero/v1/session", Join("x").encode(), "bad_request"),
             (jk, packed({k: v for k, v in join_body.items() if k != "width"}), "bad_message"),
             (jk, packed({k: v for k, v in join_body.items() if k != "blade_length"}), "bad_message"),
         ]

@@ -48,8 +48,10 @@ def poses(session: str) -> str:
     return f"{session_root(session)}/pose/*"
 
 
-# What the server declares: one queryable and one subscriber for all sessions.
-ALL_QUERIES = f"{PREFIX}/session/*/*"
+# What the server declares: one queryable and one subscriber for all sessions. The queryable takes every key
+# under session/ (** is zero or more chunks), so that a query on a key that is no query channel, deeper or
+# shallower than one, gets an error back rather than nothing.
+ALL_QUERIES = f"{PREFIX}/session/**"
 ALL_POSES = f"{PREFIX}/session/*/pose/*"
 
 

@@ -86,7 +86,7 @@ class Server:
         try:
             sid, channel, _ = keys.parse(key)
             keys.check_id(sid, "session id")
-            if channel not in _QUERY_KINDS:
+            if channel not in _QUERY_KINDS or key.count("/") != 4:
                 raise ValueError(f"{key!r} is no query channel of a session (join, snapshot or control)")
             payload = query.payload.to_bytes() if query.payload is not None else b""
             msg = decode(payload, self.config.max_message_bytes)
