@@ -971,6 +971,35 @@ def test_idle_session_expires(tmp_path):
         assert cb.deltas.empty()
 
 
+def test_a_joined_clients_messages_count_when_they_arrive_refused_or_not(tmp_path):
+    """A joined client that keeps sending keeps its session: its messages count when they arrive, not when the
+    session's worker gets to them (here it is stuck for 2.5 idle timeouts), and also when they are refused (a
+    headset stepped back: its poses are out of reach)."""
+    with running_server(tmp_path, idle_timeout=1.0) as (srv, ep), client_session(ep) as z, \
+            lacero_client(z, "kept", "a") as c:
+        join_new(c)
+        session = srv.sessions["kept"]
+        gate = threading.Event()
+        session.submit(lambda: gate.wait(10.0))  # the worker is stuck: every pose waits in the queue
+        seq = 0
+        try:
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 2.5:
+                seq += 1
+                c.send_pose(pose("a", seq, (0.0, 0.0, 0.01), active=False))
+                time.sleep(0.2)
+            assert "kept" in srv.sessions
+        finally:
+            gate.set()
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 2.5:  # 2 m away: each pose is refused (bad_pose), and still counts
+            seq += 1
+            c.send_pose(pose("a", seq, (2.0, 0.0, 0.0), active=False))
+            time.sleep(0.2)
+        assert "kept" in srv.sessions and c.deltas.empty()
+        wait_for(lambda: "kept" not in srv.sessions, 6, "the session to expire once its client fell silent", step=0.05)
+
+
 # -- 9. one delta per active pose, carrying the pose -------------------------------------------------------------------
 
 

@@ -51,7 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--max-sessions", type=int, default=64, help="sessions per server (default 64)")
     sv.add_argument("--max-vertices", type=int, default=500_000, help="vertices per session (default 500000)")
     sv.add_argument("--idle-timeout", type=finite_number("--idle-timeout"), default=600.0,
-                    help="seconds after which a session none of whose clients sent anything expires (default 600; 0: never)")
+                    help="seconds after which a session none of whose joined clients sent a message expires "
+                         "(default 600; 0: never)")
     sv.add_argument("--max-message-bytes", type=int, default=1 << 20,
                     help="size cap of an incoming message (default 1 MiB)")
     sv.add_argument("--run-for", type=finite_number("--run-for"), default=0.0,

@@ -98,15 +98,17 @@ class Server:
             self._reply(query, Error("unexpected_kind", f"a {msg.KIND!r} message does not belong on {channel!r}",
                                      key))
             return
+        session = self.sessions.get(sid)
+        if session is not None:
+            session.heard_from(msg.client)
         if channel == "join":
             self._admin.put((self._join, query, sid, msg))
             return
-        session = self.sessions.get(sid)
         if session is None:
             self._reply(query, Error("unknown_session", f"no session {sid!r} on this server", key))
             return
         if channel == "snapshot":
-            session.submit(lambda: self._snapshot(query, session, msg))
+            session.submit(lambda: self._reply(query, session.snapshot()))
         else:
             # on the session's worker, in the order the queries came: a leave sent just before is done first
             session.submit(lambda: self._control(query, session, msg))
@@ -126,6 +128,7 @@ class Server:
         if session is None:
             log.warning("dropped pose on %s: no session %r", key, sid)
             return
+        session.heard_from(msg.client)
 
         def work():
             err = session.handle_pose(msg, received)
@@ -265,17 +268,10 @@ class Server:
         # the corner attributes a client draws with; a scene's node bookkeeping stays with the file
         return loaded.mesh.maker(("uv", "normal")), None
 
-    def _snapshot(self, query, session: Session, msg: SnapshotRequest) -> None:
-        if msg.client in session.clients:
-            session.touch()
-        self._reply(query, session.snapshot())
-
     def _control(self, query, session: Session, msg: Control) -> None:
         key = str(query.key_expr)
         reply = None
-        if msg.client in session.clients:
-            session.touch()
-        elif msg.op not in _ANYONE_OPS:
+        if msg.op not in _ANYONE_OPS and msg.client not in session.clients:
             self._reply(query, Error("not_joined", f"client {msg.client!r} has not joined session {session.id!r}: "
                                      f"only its clients may {msg.op}", key))
             return

@@ -176,10 +176,12 @@ class Session:
         """Run ``fn`` on this session's worker, after everything submitted before it."""
         self._queue.put(fn)
 
-    def touch(self) -> None:
-        """A joined client did something (a join, a pose taken, a control op or a snapshot request of its own):
-        the session is not idle. Nothing else counts, so a stranger's refused poses cannot keep it alive."""
-        self.last_activity = time.monotonic()
+    def heard_from(self, client: str) -> None:
+        """A message of ``client`` arrived (called where it arrives, before it waits in the queue): if it is one
+        of this session's clients, the session is not idle, whatever becomes of the message (a pose out of
+        reach, say). A client that has not joined keeps no session alive."""
+        if client in self.clients:
+            self.last_activity = time.monotonic()
 
     def stop(self) -> None:
         self._queue.put(None)
@@ -288,7 +290,7 @@ class Session:
         self.clients.add(client)
         self.blades[client] = self.blade_length if blade_length is None else blade_length
         self.pose_seqs[client] = -1
-        self.touch()
+        self.last_activity = time.monotonic()
 
     def dismiss(self, client: str) -> None:
         """A client leaves: its stroke ends, its grabber or probe lets go (it could send no pose to release
@@ -337,7 +339,6 @@ class Session:
             return Error("bad_pose", f"pose {pose.seq} of {pose.client} has a radius of {pose.radius:g} m, more than "
                          f"{self.limits.max_pose_distance:g} tissue sizes", f"pose/{pose.seq}")
         self.pose_seqs[pose.client] = pose.seq  # taken: a refused pose leaves everything as it was
-        self.touch()
         if pose.tool != "scalpel":
             self.engine.end_stroke(pose.client)
             self._tool_pose(pose, np.array(p_mesh))
