@@ -180,13 +180,8 @@ class TissueMesh:
             # pass writes no attribute): float ones interpolated and written in one compiled pass each, the
             # others (skin influences, other types) interpolated first and then written.
             root = bary = None
-            new_attr = {}
-            for name, arr in self.corner_attr.items():
-                if not _in_place(name, arr):
-                    new_attr = interpolate_corner_attributes(
-                        {k: v for k, v in self.corner_attr.items() if not _in_place(k, v)}, record.face_root,
-                        record.face_bary)
-                    break
+            rest = {name: arr for name, arr in self.corner_attr.items() if not _in_place(name, arr)}
+            new_attr = interpolate_corner_attributes(rest, record.face_root, record.face_bary) if rest else {}
             ids = np.ascontiguousarray(record.face_ids, np.int32)
             for name, arr in self.corner_attr.items():
                 if _in_place(name, arr):

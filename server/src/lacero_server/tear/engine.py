@@ -380,8 +380,8 @@ def commit_kernel(out_vpos, out_fvert, out_froot, out_fbary, out_removed, out_li
     ``fbary``; their lengths are the plan's counts) with the slots :func:`reserve_kernel` gives and the
     numbering of :func:`number_kernel` (which also fills ``root_corners``, ``removed_corners``, ``lip_slots``
     and ``face_origin``), then the record applied by :func:`apply_kernel`, then its faces entered in the grid
-    by :func:`grid_insert`. The same three kernels :meth:`TissueMesh.reserve_faces`, :meth:`TissueMesh.apply`
-    and :meth:`FaceGrid.insert` call, without the glue between them.
+    by :func:`grid_insert`: the kernels that :meth:`TissueMesh.reserve_faces`, :meth:`TissueMesh.apply` and
+    :meth:`FaceGrid.insert` call, and the numbering, without the Python between them.
 
     Returns (status, free stack size, vertex slots needed, face slots needed, grid entries or -1 for a full
     pool). With NEED_ROOM nothing was changed: the arrays (vertices, faces, ``face_origin``, the free stack)
