@@ -179,16 +179,15 @@ class TissueMesh:
             # Attributes of written faces come from their roots as they were before the change (the topology
             # pass writes no attribute): float ones interpolated and written in one compiled pass each, the
             # others (skin influences, other types) interpolated first and then written.
-            root = bary = None
             rest = {name: arr for name, arr in self.corner_attr.items() if not _in_place(name, arr)}
             new_attr = interpolate_corner_attributes(rest, record.face_root, record.face_bary) if rest else {}
-            ids = np.ascontiguousarray(record.face_ids, np.int32)
-            for name, arr in self.corner_attr.items():
-                if _in_place(name, arr):
-                    if root is None:
-                        root = np.ascontiguousarray(record.face_root, np.int64)
-                        bary = np.ascontiguousarray(record.face_bary)
-                    corner_write_kernel(arr, root, bary, name in UNIT_ATTRIBUTES, ids)
+            if len(rest) < len(self.corner_attr):  # the record's arrays as the kernel takes them, once
+                root = np.ascontiguousarray(record.face_root, np.int64)
+                bary = np.ascontiguousarray(record.face_bary)
+                ids = np.ascontiguousarray(record.face_ids, np.int32)
+                for name, arr in self.corner_attr.items():
+                    if name not in rest:
+                        corner_write_kernel(arr, root, bary, name in UNIT_ATTRIBUTES, ids)
             if self._skin is not None:
                 self._skin_per_vertex(record, new_attr)
             for name, values in new_attr.items():
