@@ -11,7 +11,9 @@ Counts after a whole run move by a few either way with any change to the engine,
 changes every later one. So the main figure here is per step: the faces under 1 degree among the faces each
 step's record writes (a later step often cuts such a face again). The contract itself is about the output, so
 each case also gives the faces under 1 degree left at the end of its runs beyond the input's
-(``left_in_output``), and how many runs left any (``runs_left_with_any``).
+(``left_in_output``), and how many runs left any (``runs_left_with_any``). A step whose plan would add such a
+face is planned again with finer snaps (``engine.FINER_SNAPS``): ``planned_again`` counts those steps, and
+``planned_again_still_adding`` those where no finer plan adds none.
 
 With ``--base REV``, each step is also torn by REV's engine (a copy of ``lacero_server`` from git, renamed
 ``lacero_base``, with its own numba cache under ``~/.cache/lacero/bench_slivers/``) from the same state, a deep
@@ -134,7 +136,8 @@ def run(pos, faces, rng, width, base_engine=None) -> dict:
     m = engine.mesh
     extra = sliver_count(m.vertex_pos, m.face_vert[m.alive_faces()]) - sliver_count(pos, faces)
     out = {"steps": steps, "slivers_written": here, "left_in_output": max(extra, 0),
-           "runs_left_with_any": int(extra > 0)}
+           "runs_left_with_any": int(extra > 0), "planned_again": engine.replanned,
+           "planned_again_still_adding": engine.slivers_left}
     if base_engine is not None:
         out.update(base_slivers_written=base, steps_differing=differ, steps_worse=worse)
     return out, listed
@@ -192,13 +195,15 @@ def main() -> int:
     total = {k: sum(row.get(k, 0) for row in rows.values()) for k in next(iter(rows.values()))}
     res = {"bench": "slivers", "machine": mach, "base": sha, "cases": rows, "total": total, "steps": listed,
            "bench_seconds": round(time.perf_counter() - t0, 1)}
-    head = ["case", "runs", "steps", "faces < 1 deg written", "left in the output (runs)"] + (
+    head = ["case", "runs", "steps", "faces < 1 deg written", "left in the output (runs)",
+            "planned again (still adding)"] + (
         ["by base", "steps differing", "steps worse"] if sha else [])
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
     for key, row in [*rows.items(), ("total", total)]:
         cells = [key, row["runs"], row["steps"], row["slivers_written"],
-                 f"{row['left_in_output']} ({row['runs_left_with_any']})"]
+                 f"{row['left_in_output']} ({row['runs_left_with_any']})",
+                 f"{row['planned_again']} ({row['planned_again_still_adding']})"]
         if sha:
             cells += [row["base_slivers_written"], row["steps_differing"], row["steps_worse"]]
         print("| " + " | ".join(str(c) for c in cells) + " |")

@@ -99,20 +99,27 @@ def edge_counts(faces):
     return uniq, count
 
 
-def min_angles_deg(pos, faces):
-    t = pos[faces]
+def triangle_min_angles_deg(t):
+    """The smallest angle of each triangle of corners ``t`` (n, 3, 3), in degrees (0 at a corner with an edge of
+    zero length)."""
     out = []
     for i in range(3):
         u = t[:, (i + 1) % 3] - t[:, i]
         v = t[:, (i + 2) % 3] - t[:, i]
-        c = np.einsum("ij,ij->i", u, v) / (np.linalg.norm(u, axis=1) * np.linalg.norm(v, axis=1))
+        den = np.linalg.norm(u, axis=1) * np.linalg.norm(v, axis=1)
+        c = np.divide(np.einsum("ij,ij->i", u, v), den, out=np.ones(len(t)), where=den > 0)
         out.append(np.degrees(np.arccos(np.clip(c, -1, 1))))
     return np.min(out, axis=0)
 
 
 def sliver_count(pos, faces) -> int:
     """Faces with an angle under 1 degree (the tear's quality contract counts these)."""
-    return int((min_angles_deg(np.asarray(pos, float), np.asarray(faces)) < 1.0).sum())
+    return triangle_slivers(np.asarray(pos, float)[np.asarray(faces)])
+
+
+def triangle_slivers(t) -> int:
+    """How many triangles of corners ``t`` (n, 3, 3) have an angle under 1 degree."""
+    return int((triangle_min_angles_deg(np.asarray(t, float)) < 1.0).sum())
 
 
 def isolated_face_count(faces) -> int:

@@ -13,7 +13,8 @@ from lacero_server.tear import kernels
 from lacero_server.tear.blade import step_pieces
 from lacero_server.tear.engine import BladeSample, TearEngine
 from lacero_server.tear.grid import FaceGrid
-from meshcheck import creased, edge_counts, icosphere, line, live, sheet
+from lacero_server.tear.plan import PLAN_SLIVERS, plan_slivers
+from meshcheck import creased, edge_counts, icosphere, line, live, sheet, triangle_slivers
 
 
 def test_grid_query_matches_brute_force_box_overlap():
@@ -59,12 +60,13 @@ def test_grid_finds_faces_entered_beyond_its_first_extent():
 
 class ChainedEngine(TearEngine):
     """An engine that checks each step's fused plan (plan_tear) against the three kernels it chains, called one
-    by one as the engine called them before: step_pieces, FaceGrid.query, plan_step."""
+    by one as the engine called them before: step_pieces, FaceGrid.query, plan_step; and the faces under 1 degree
+    it counts (plan_slivers) against :func:`reference_plan_slivers`."""
 
     planned = 0
 
-    def _plan(self, prev, sample, stroke):
-        m, tol = self.mesh, self.tol
+    def _plan(self, prev, sample, stroke, tol=None):
+        m, tol = self.mesh, tol or self.tol
         pieces = step_pieces(prev.tip, prev.end, sample.tip, sample.end, self.width, stroke.box_end, tol.motion,
                              self.margin)
         if pieces is not None:
@@ -87,7 +89,7 @@ class ChainedEngine(TearEngine):
                 if counts[kernels.STATUS] == kernels.OK:
                     break
                 need *= 2
-        planned = super()._plan(prev, sample, stroke)
+        planned = super()._plan(prev, sample, stroke, tol)
         assert planned == (pieces is not None)
         if not planned:
             return planned
@@ -111,8 +113,38 @@ class ChainedEngine(TearEngine):
                out[6][:nlip])
         for a, r in zip(mine, ref):
             assert np.array_equal(a, r)
+        assert self._info[PLAN_SLIVERS] == reference_plan_slivers(m.vertex_pos, m.face_vert, *ref[:2], ref[4])
         self.planned += 1
         return planned
+
+
+def reference_plan_slivers(vertex_pos, face_vert, out_vpos, out_fvert, removed) -> int:
+    """plan_slivers in numpy: faces under 1 degree written (corners v >= 0 are slots, v < 0 the plan's new vertex
+    -v - 1), less those removed."""
+    out_fvert = np.asarray(out_fvert)
+    corners = np.where((out_fvert >= 0)[..., None], vertex_pos[np.maximum(out_fvert, 0)],
+                       out_vpos[np.maximum(-out_fvert - 1, 0)]) if len(out_fvert) else np.zeros((0, 3, 3))
+    return triangle_slivers(corners) - triangle_slivers(vertex_pos[face_vert[removed]])
+
+
+def test_plan_slivers_matches_its_reference():
+    """Written faces with new and old corners, slivers (a cap, a needle, a face of zero area) among them, and
+    removed faces, slivers among those too: the kernel counts what the reference does, on random such plans."""
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        vertex_pos = rng.normal(size=(12, 3))
+        out_vpos = rng.normal(size=(6, 3))
+        vertex_pos[1] = vertex_pos[0] + 1e-3 * rng.normal(size=3)  # a needle's short edge
+        vertex_pos[2] = 0.5 * (vertex_pos[3] + vertex_pos[4]) + 1e-3 * rng.normal(size=3)  # a cap's apex
+        out_vpos[0] = vertex_pos[5]  # a face with this corner and vertex 5 has zero area
+        face_vert = rng.integers(0, 12, size=(10, 3)).astype(np.int32)
+        face_vert[:3] = [[0, 1, 6], [3, 4, 2], [7, 8, 9]]
+        out_fvert = np.concatenate([rng.integers(-6, 12, size=(8, 3)), [[0, 1, -2], [2, 3, 4], [5, -1, 7]]])
+        removed = rng.choice(10, size=int(rng.integers(0, 6)), replace=False)
+        got = plan_slivers(vertex_pos, face_vert, out_vpos, out_fvert, len(out_fvert), removed, len(removed))
+        assert got == reference_plan_slivers(vertex_pos, face_vert, out_vpos, out_fvert, removed)
+    # the reference counts what the contract counts: 3 slivers written, the 1 of face 0 removed
+    assert reference_plan_slivers(vertex_pos, face_vert, out_vpos, out_fvert[-3:], [0, 2]) == 2
 
 
 def strokes_over(engine, pos, rng, strokes=4):

@@ -11,6 +11,7 @@ import trimesh
 from lacero_server.mesh.default_tissue import slab
 from lacero_server.mesh.tissue import TissueMesh
 from lacero_server.tear.engine import BladeSample, TearEngine
+from lacero_server.tolerances import Tolerances
 from meshcheck import (assert_original_vertices_unmoved, assert_valid, boundary_edge_count, creased,
                        edge_counts, icosphere, line, live, shared_model, sheet, sliver_count, tear, thin_sheet,
                        isolated_face_count, vertical_stroke)
@@ -258,6 +259,41 @@ def new_slivers(mesh, pos, faces) -> int:
     return sliver_count(*live(mesh)) - sliver_count(pos, faces)
 
 
+def test_a_step_that_would_leave_a_sliver_is_planned_again_with_finer_snaps():
+    """Random strokes over the thin plate (seed 41, width 0): one step's plan with the mesh's snaps writes a face
+    under 1 degree that stays to the end; planned again with finer snaps, it writes none, and nothing else is
+    lost. Without the second plan (an engine with no finer snaps to try), the face is left."""
+    found = {}
+    for finer in (True, False):
+        pos, faces = thin_sheet()
+        engine = TearEngine(TissueMesh(pos, faces))
+        if not finer:
+            engine._finer = []
+        for stroke in random_blades(pos, np.random.default_rng(41)):
+            for tip, end in stroke:
+                engine.step(BladeSample(tip, end, True))
+            engine.end_stroke()
+        assert engine.defects == 0
+        found[finer] = (new_slivers(engine.mesh, pos, faces), engine.replanned, engine.slivers_left)
+        if finer:
+            assert_valid(engine.mesh, pos, faces)
+            assert_original_vertices_unmoved(engine.mesh, pos)
+    assert found[True] == (0, 1, 0)
+    assert found[False][0] == 1 and found[False][2] == 1
+
+
+def test_finer_tolerances_scale_every_snap_and_nothing_else():
+    tol = Tolerances.for_extent(0.12)
+    half = tol.finer(0.5)
+    assert (half.snap_base, half.snap_rel, half.snap_cap, half.plane) == (
+        tol.snap_base * 0.5, tol.snap_rel * 0.5, tol.snap_cap * 0.5, tol.plane * 0.5)
+    assert (half.extent, half.motion) == (tol.extent, tol.motion)
+    assert tol.finer(1.0) == tol
+    for bad in (0.0, -0.5, 1.5, math.nan):
+        with pytest.raises(ValueError, match="factor must be in"):
+            tol.finer(bad)
+
+
 def test_corner_normals_at_a_vertex_agree_after_random_strokes():
     """A sphere's vertex normals as a per-corner attribute, torn by random strokes at both widths over eight
     seeds: every corner at one vertex carries the same normal, within 0.1 degree (0.08 measured). Faces written
@@ -436,10 +472,9 @@ def test_random_strokes_on_the_shared_models_tear_every_chord(name):
     on the bunny with seeds 0, 4, 5 and 6). It now walks the plane through both ends. No face is left afloat:
     on the bunny with seed 8, a long thin face kept beside the gap lost both neighbours and had the tissue's
     boundary on its third side, beyond the faces plan_step keeps; it is a shred now that such an edge is
-    checked among all the faces queried. Each new vertex is first written inside its root. Faces under 1 degree
-    are not asked about here: random strokes over these meshes still leave some (2 on the bunny over ten seeds,
-    9 before points a step made on a straight lip could be dropped across two roots, 11 before points on an
-    edge between two roots moved), which is the issue's open point."""
+    checked among all the faces queried. Each new vertex is first written inside its root. No new face under 1
+    degree is left: 1 was on the bunny over these seeds (and 4 on spot), before a step that would leave one
+    was planned again with finer snaps (9 and 11 before earlier passes)."""
     tm = trimesh.load(shared_model(name), process=False)
     pos, faces = np.asarray(tm.vertices, float), np.asarray(tm.faces)
     for seed in range(9):
@@ -447,7 +482,7 @@ def test_random_strokes_on_the_shared_models_tear_every_chord(name):
         mesh, engine, _, _ = random_strokes(lambda: (pos, faces), np.random.default_rng(seed), 0.002, results=results)
         assert engine.defects == 0, f"seed {seed}"
         assert_new_vertices_first_written_inside(results)
-        assert_valid(mesh, pos, faces, new_slivers=len(faces))
+        assert_valid(mesh, pos, faces)
         assert isolated_face_count(live(mesh)[1]) <= isolated_face_count(faces), f"seed {seed}: a face afloat"
 
 

@@ -7,7 +7,7 @@ stays below 0.001 of that extent, as the tear contract promises.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 #: The snap distance never exceeds this fraction of the mesh's largest extent.
 SNAP_CAP_FRACTION = 9.0e-4
@@ -45,3 +45,11 @@ class Tolerances:
             plane=SNAP_CAP_FRACTION * extent,
             motion=1.0e-6 * extent,
         )
+
+    def finer(self, factor: float) -> "Tolerances":
+        """These tolerances with every snap distance (``snap_base``, ``snap_rel``, ``snap_cap``, ``plane``) times
+        ``factor`` (0 < factor <= 1): a tear step that would leave a sliver is planned again with these."""
+        if not 0.0 < factor <= 1.0:
+            raise ValueError(f"factor must be in (0, 1], got {factor!r}")
+        return replace(self, snap_base=self.snap_base * factor, snap_rel=self.snap_rel * factor,
+                       snap_cap=self.snap_cap * factor, plane=self.plane * factor)

@@ -27,9 +27,16 @@ from ..tolerances import Tolerances
 from . import grid, kernels
 from .blade import NO_PREV, BoxEnd, PieceBuffers, new_box_end
 from .grid import FaceGrid, grid_insert
-from .plan import CAND_FULL, N_INFO, NO_SWEEP, OUT_MIN, PLAN_NEED, PLAN_STATUS, PLANNED, flush_if_stale, plan_tear
+from .plan import (CAND_FULL, N_INFO, NO_SWEEP, OUT_MIN, PLAN_NEED, PLAN_SLIVERS, PLAN_STATUS, PLANNED,
+                   flush_if_stale, plan_tear)
 
 log = logging.getLogger(__name__)
+
+#: A step whose plan would add faces under 1 degree to the mesh is planned again with its snap distances times
+#: each of these in turn, until one adds none; the plan that adds the fewest is kept (the first of equals). A
+#: snap that cleans one place puts a point a snap away from a feature in another: where the cut runs close beside
+#: a thin face, a point kept off the feature gives the room to mend it that one snapped onto it takes away.
+FINER_SNAPS = (0.7, 0.5, 0.35, 0.25, 0.125)
 
 
 @dataclass(frozen=True)
@@ -114,6 +121,11 @@ class TearEngine:
         self.width = float(width)
         self.record_lips = record_lips
         self.tol = tolerances or Tolerances.for_extent(mesh.extent())
+        self._finer = [self.tol.finer(f) for f in FINER_SNAPS]
+        #: steps planned again with finer snaps (see FINER_SNAPS), and of those, the steps that still add a face
+        #: under 1 degree
+        self.replanned = 0
+        self.slivers_left = 0
         #: how far beyond the swept region a step's query box reaches (a snap reaches 2 snap caps)
         self.margin = 2.0 * self.tol.snap_cap + 1e-9 * self.tol.extent
         faces = mesh.alive_faces()
@@ -183,6 +195,8 @@ class TearEngine:
         planned = self._plan(prev, sample, stroke)
         if not planned:  # a blade that did not move: keep tearing from where it was
             return StepResult(ChangeRecord.empty(self.mesh.version), 0)
+        if self._info[PLAN_SLIVERS] > 0:
+            self._plan_finer(prev, sample, stroke)
         stroke.prev = sample
         if self.width > 0:
             stroke.box_end, stroke.spare = stroke.spare, stroke.box_end
@@ -193,11 +207,31 @@ class TearEngine:
 
     # -- internals -------------------------------------------------------------------------------------------
 
-    def _plan(self, prev: BladeSample, sample: BladeSample, stroke: _Stroke) -> bool:
-        """Plan the step from ``prev`` to ``sample`` (see :func:`plan_tear`), growing buffers until they are big
-        enough; False when the blade swept nothing. The plan is in ``self._counts`` (all zero when no face was
-        near) and the output buffers; the cut pieces in ``self._pieces``."""
-        m, g, b, tol = self.mesh, self.grid, self._pieces, self.tol
+    def _plan_finer(self, prev: BladeSample, sample: BladeSample, stroke: _Stroke) -> None:
+        """Plan the step again with finer snaps (:data:`FINER_SNAPS`) and keep the plan that adds the fewest faces
+        under 1 degree; called when the plan with the mesh's own tolerances adds any."""
+        self.replanned += 1
+        best, best_tol, last = int(self._info[PLAN_SLIVERS]), None, None
+        for tol in self._finer:
+            self._plan(prev, sample, stroke, tol)
+            last = tol
+            n = int(self._info[PLAN_SLIVERS])
+            if n < best:
+                best, best_tol = n, tol
+            if n <= 0:
+                break
+        if best > 0:
+            self.slivers_left += 1
+        if last is not best_tol:  # the buffers hold the last plan: make the best one again
+            self._plan(prev, sample, stroke, best_tol)
+
+    def _plan(self, prev: BladeSample, sample: BladeSample, stroke: _Stroke, tol: Tolerances | None = None) -> bool:
+        """Plan the step from ``prev`` to ``sample`` (see :func:`plan_tear`) with the snap distances of ``tol``
+        (default: the engine's), growing buffers until they are big enough; False when the blade swept
+        nothing. The plan is in ``self._counts`` (all zero when no face was near) and the output buffers; the
+        cut pieces in ``self._pieces``. It changes nothing else, so a step may be planned again."""
+        m, g, b = self.mesh, self.grid, self._pieces
+        tol = tol or self.tol
         if len(self._vmap) < m.vertex_capacity:
             self._vmap = np.full(m.vertex_capacity, -1, np.int32)
         p = stroke.box_end or NO_PREV

@@ -17,12 +17,13 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
 from numba import njit
 
 from . import blade, grid, kernels
 from .blade import pieces_kernel
 from .grid import grid_query
-from .kernels import N_COUNTS, plan_step
+from .kernels import _SIN_1DEG, N_COUNTS, N_FACES_OUT, N_REMOVED, OK, STATUS, _sin_min_angle, plan_step
 
 # info[PLAN_STATUS] after plan_tear
 PLANNED = 0  # ``counts`` holds the plan (its own status says whether the output buffers were big enough)
@@ -34,7 +35,8 @@ PLAN_CANDIDATES = 1  # candidate faces found
 PLAN_NEED = 2  # the output rows the plan was (or would have been) given
 PLAN_PIECES = 3
 PLAN_BOXES = 4
-N_INFO = 5
+PLAN_SLIVERS = 5  # faces under 1 degree the plan writes, less those it removes (see plan_slivers)
+N_INFO = 6
 
 #: the fewest output rows a plan is given (a power of two); it gets the smallest power of two that is at
 #: least OUT_PER_CANDIDATE rows per candidate face plus OUT_MIN
@@ -53,6 +55,28 @@ def plan_need(ncand, need_min):
 
 
 @njit(cache=True, nogil=True)
+def plan_slivers(vertex_pos, face_vert, out_vpos, out_fvert, nout, out_removed, nrem):
+    """Faces with an angle under 1 degree among the ``nout`` faces a plan writes, less those among the ``nrem``
+    faces it removes: how many the step would add to the mesh. A written face's corner ``v`` is vertex slot
+    ``v`` when ``v >= 0``, else the plan's new vertex ``-v - 1`` (row ``-v - 1`` of ``out_vpos``)."""
+    n = 0
+    pts = np.empty((3, 3))
+    for i in range(nout):
+        for c in range(3):
+            v = out_fvert[i, c]
+            for k in range(3):
+                pts[c, k] = vertex_pos[v, k] if v >= 0 else out_vpos[-v - 1, k]
+        if _sin_min_angle(pts[0], pts[1], pts[2]) < _SIN_1DEG:
+            n += 1
+    for i in range(nrem):
+        f = out_removed[i]
+        if _sin_min_angle(vertex_pos[face_vert[f, 0]], vertex_pos[face_vert[f, 1]],
+                          vertex_pos[face_vert[f, 2]]) < _SIN_1DEG:
+            n -= 1
+    return n
+
+
+@njit(cache=True, nogil=True)
 def plan_tear(tip0, end0, tip1, end1, width, has_prev, prev_plane, prev_tip_con, prev_end_con, prev_cap_con,
               prev_corners, motion_tol, margin, planes, cons, ncons, boxes, box_cons, nbox_cons, lo, hi, normal,
               motion, next_plane, next_tip_con, next_end_con, next_cap_con, next_corners,
@@ -62,7 +86,8 @@ def plan_tear(tip0, end0, tip1, end1, width, has_prev, prev_plane, prev_tip_con,
               out_lip_dir, counts, info):
     """Cut pieces (arguments as :func:`pieces_kernel`), then the alive faces near them (as :func:`grid_query`,
     into ``cand``), then the plan over those (as :func:`plan_step`, on the first :func:`plan_need` rows of the
-    output buffers). ``info`` (int64 (N_INFO,)) says how far it got; ``counts`` is the plan's."""
+    output buffers). ``info`` (int64 (N_INFO,)) says how far it got and, for a whole plan, how many faces under 1
+    degree it adds (:func:`plan_slivers`); ``counts`` is the plan's."""
     for k in range(N_INFO):
         info[k] = 0
     for k in range(N_COUNTS):
@@ -94,6 +119,9 @@ def plan_tear(tip0, end0, tip1, end1, width, has_prev, prev_plane, prev_tip_con,
               face_origin, first_new, bary_out, out_vpos[:need], out_fvert[: 4 * need], out_froot[: 4 * need],
               out_fbary[: 4 * need], out_removed[: 4 * need], out_lip_v[: 2 * need], out_lip_dir[: 2 * need],
               counts)
+    if counts[STATUS] == OK:
+        info[PLAN_SLIVERS] = plan_slivers(vertex_pos, face_vert, out_vpos, out_fvert, counts[N_FACES_OUT],
+                                          out_removed, counts[N_REMOVED])
 
 
 def flush_if_stale(dispatcher, sources) -> bool:
