@@ -35,8 +35,9 @@ log = logging.getLogger(__name__)
 #: A step whose plan would add faces under 1 degree to the mesh is planned again with its snap distances times
 #: each of these in turn, until one adds none; the plan that adds the fewest is kept (the first of equals). A
 #: snap that cleans one place puts a point a snap away from a feature in another: where the cut runs close beside
-#: a thin face, a point kept off the feature gives the room to mend it that one snapped onto it takes away.
-FINER_SNAPS = (0.7, 0.5, 0.35, 0.25, 0.125)
+#: a thin face, a point kept off the feature gives the room to mend it that one snapped onto it takes away. The
+#: first five mend most such steps; the rest, in between, mend a few more (1 in 20 000 random-stroke steps).
+FINER_SNAPS = (0.7, 0.5, 0.35, 0.25, 0.125, 0.9, 0.8, 0.6, 0.42, 0.3, 0.18, 0.06)
 
 
 @dataclass(frozen=True)
