@@ -112,6 +112,10 @@ def written_slivers(mesh, record) -> int:
     return sliver_count(mesh.vertex_pos, record.face_vert) if len(record.face_ids) else 0
 
 
+#: the wall time of each step (ms), of the steps planned again with finer snaps and of the others
+times_again, times = [[]], [[]]
+
+
 def run(pos, faces, rng, width, base_engine=None) -> dict:
     """Six random strokes; the faces under 1 degree each step wrote (and REV's engine, from the same states)."""
     engine = TearEngine(TissueMesh(pos, faces), width=width)
@@ -123,7 +127,11 @@ def run(pos, faces, rng, width, base_engine=None) -> dict:
             if base_engine is not None:
                 other = transplant(engine, {})
                 nb = written_slivers(other.mesh, other.step(base_engine.BladeSample(tip, end, True)).record)
-            n = written_slivers(engine.mesh, engine.step(BladeSample(tip, end, True)).record)
+            again = engine.replanned
+            t0 = time.perf_counter()
+            record = engine.step(BladeSample(tip, end, True)).record
+            (times_again if engine.replanned > again else times)[0].append((time.perf_counter() - t0) * 1e3)
+            n = written_slivers(engine.mesh, record)
             if n or (nb is not None and nb != n):
                 listed.append([steps, n, nb])
             here += n
@@ -193,8 +201,9 @@ def main() -> int:
             row[k] = row.get(k, 0) + v
         listed += [{"case": key, "seed": seed, "sample": i, "written": n, "by_base": nb} for i, n, nb in at]
     total = {k: sum(row.get(k, 0) for row in rows.values()) for k in next(iter(rows.values()))}
-    res = {"bench": "slivers", "machine": mach, "base": sha, "cases": rows, "total": total, "steps": listed,
-           "bench_seconds": round(time.perf_counter() - t0, 1)}
+    step_ms = {"others": common.summary(times[0]), "planned_again": common.summary(times_again[0])}
+    res = {"bench": "slivers", "machine": mach, "base": sha, "cases": rows, "total": total, "step_ms": step_ms,
+           "steps": listed, "bench_seconds": round(time.perf_counter() - t0, 1)}
     head = ["case", "runs", "steps", "faces < 1 deg written", "left in the output (runs)",
             "planned again (still adding)"] + (
         ["by base", "steps differing", "steps worse"] if sha else [])
@@ -207,6 +216,11 @@ def main() -> int:
         if sha:
             cells += [row["base_slivers_written"], row["steps_differing"], row["steps_worse"]]
         print("| " + " | ".join(str(c) for c in cells) + " |")
+    a, o = step_ms["planned_again"], step_ms["others"]
+    if a["n"] and o["n"]:
+        print(f"step time, steps planned again (n = {a['n']}) against the others (n = {o['n']}): p50 "
+              f"{a['p50_ms']:.3f} / {o['p50_ms']:.3f} ms ({a['p50_ms'] / o['p50_ms']:.1f}x), max {a['max_ms']:.3f} / "
+              f"{o['max_ms']:.3f} ms" + (" (with --base, each step's time includes copying the engine)" if sha else ""))
     for e in listed:
         if e["by_base"] is not None and e["written"] > e["by_base"]:
             print(f"worse: {e['case']} seed {e['seed']} sample {e['sample']}: {e['written']} against {e['by_base']}")
