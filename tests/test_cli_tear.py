@@ -590,6 +590,7 @@ def test_valid_run_report(valid_run, slab_arrays):
     assert r["vertices_in"] == len(pos) and r["faces_in"] == len(faces)
     assert r["faces_out"] > r["faces_in"] and r["vertices_out"] > r["vertices_in"]
     assert r["width"] == 0.0
+    assert r["defects"] == 0 and r["steps_planned_again"] == 0 and r["steps_adding_slivers"] == 0
 
 
 def test_valid_run_stroke_without_gap(tmp_path, outdir, slab_obj):

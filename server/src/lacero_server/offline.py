@@ -82,5 +82,7 @@ def tear_gesture(mesh: TissueMesh, gesture: Gesture, width: float, opening: floa
         "width": float(width),
         "open": float(opening),
         "defects": int(engine.defects),
+        "steps_planned_again": int(engine.replanned),
+        "steps_adding_slivers": int(engine.slivers_left),
     }
     return engine, report
