@@ -22,8 +22,7 @@ Cases:
    ``TearEngine(mesh, width=0)`` and ``SoftBody(mesh)`` per repetition; strokes with the blade vertical
    (q = identity, blade 0.3 long, tip at y = -0.05, end at y = 0.25, so it crosses the back's surface from
    inside the body) across the bunny along z from -0.15 to 0.2 at x = -0.05, 0.05, 0.15, in 2 mm steps, one
-   stroke per key. After every non-empty ``engine.step`` the script calls ``soft.after_tear(step,
-   root_corners, removed_corners, plane, lip_slots, lip_dirs, engine.tol.plane)`` exactly as
+   stroke per key. After every non-empty ``engine.step`` the script calls ``soft.after_tear(step)`` exactly as
    ``Session.handle_pose`` does, and times that call alone; the same step's ``engine.step`` is timed too (the
    ratio's peer). One more pass, with timers wrapped around ``kernels.tear_update`` and
    ``SoftBody._rebuild_pairs``, splits after_tear into the kernel, the coupling-pair rebuild and the rest (for
@@ -262,7 +261,7 @@ def tear_rep(src, strokes, probe=None) -> dict:
             if probe is not None:
                 probe["on"] = True
             t2 = time.perf_counter()
-            soft.after_tear(r, engine.tol.plane)
+            soft.after_tear(r)
             t3 = time.perf_counter()
             if probe is not None:
                 probe["on"] = False

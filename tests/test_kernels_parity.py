@@ -13,8 +13,8 @@ from lacero_server.tear import kernels
 from lacero_server.tear.blade import step_pieces
 from lacero_server.tear.engine import BladeSample, TearEngine
 from lacero_server.tear.grid import FaceGrid
-from lacero_server.tear.plan import PLAN_SLIVERS, plan_slivers
-from meshcheck import creased, edge_counts, icosphere, line, live, sheet, triangle_slivers
+from lacero_server.tear.plan import PLAN_NEW_SLIVERS, PLAN_SLIVERS, plan_slivers
+from meshcheck import creased, edge_counts, icosphere, line, live, sheet, triangle_min_angles_deg, triangle_slivers
 
 
 def test_grid_query_matches_brute_force_box_overlap():
@@ -113,23 +113,27 @@ class ChainedEngine(TearEngine):
                out[6][:nlip])
         for a, r in zip(mine, ref):
             assert np.array_equal(a, r)
-        assert self._info[PLAN_SLIVERS] == reference_plan_slivers(m.vertex_pos, m.face_vert, *ref[:2], ref[4])
+        assert (self._info[PLAN_SLIVERS], self._info[PLAN_NEW_SLIVERS]) == reference_plan_slivers(
+            m.vertex_pos, m.face_vert, *ref[:3], ref[4])
         self.planned += 1
         return planned
 
 
-def reference_plan_slivers(vertex_pos, face_vert, out_vpos, out_fvert, removed) -> int:
+def reference_plan_slivers(vertex_pos, face_vert, out_vpos, out_fvert, out_froot, removed) -> tuple:
     """plan_slivers in numpy: faces under 1 degree written (corners v >= 0 are slots, v < 0 the plan's new vertex
-    -v - 1), less those removed."""
+    -v - 1), less those removed; and the written ones whose root (a face of the mesh) is no such face."""
     out_fvert = np.asarray(out_fvert)
     corners = np.where((out_fvert >= 0)[..., None], vertex_pos[np.maximum(out_fvert, 0)],
                        out_vpos[np.maximum(-out_fvert - 1, 0)]) if len(out_fvert) else np.zeros((0, 3, 3))
-    return triangle_slivers(corners) - triangle_slivers(vertex_pos[face_vert[removed]])
+    thin = triangle_min_angles_deg(corners) < 1.0
+    fresh = int((thin & (triangle_min_angles_deg(vertex_pos[face_vert[np.asarray(out_froot, int)]]) >= 1.0)).sum())
+    return triangle_slivers(corners) - triangle_slivers(vertex_pos[face_vert[removed]]), fresh
 
 
 def test_plan_slivers_matches_its_reference():
     """Written faces with new and old corners, slivers (a cap, a needle, a face of zero area) among them, and
-    removed faces, slivers among those too: the kernel counts what the reference does, on random such plans."""
+    removed faces, slivers among those too, and roots sliver or not: the kernel counts what the reference does,
+    on random such plans."""
     rng = np.random.default_rng(3)
     for _ in range(200):
         vertex_pos = rng.normal(size=(12, 3))
@@ -140,11 +144,14 @@ def test_plan_slivers_matches_its_reference():
         face_vert = rng.integers(0, 12, size=(10, 3)).astype(np.int32)
         face_vert[:3] = [[0, 1, 6], [3, 4, 2], [7, 8, 9]]
         out_fvert = np.concatenate([rng.integers(-6, 12, size=(8, 3)), [[0, 1, -2], [2, 3, 4], [5, -1, 7]]])
+        out_froot = rng.integers(0, 10, size=len(out_fvert))  # roots: faces 0 and 1 are slivers
         removed = rng.choice(10, size=int(rng.integers(0, 6)), replace=False)
-        got = plan_slivers(vertex_pos, face_vert, out_vpos, out_fvert, len(out_fvert), removed, len(removed))
-        assert got == reference_plan_slivers(vertex_pos, face_vert, out_vpos, out_fvert, removed)
-    # the reference counts what the contract counts: 3 slivers written, the 1 of face 0 removed
-    assert reference_plan_slivers(vertex_pos, face_vert, out_vpos, out_fvert[-3:], [0, 2]) == 2
+        got = plan_slivers(vertex_pos, face_vert, out_vpos, out_fvert, out_froot, len(out_fvert), removed,
+                           len(removed))
+        assert got == reference_plan_slivers(vertex_pos, face_vert, out_vpos, out_fvert, out_froot, removed)
+    # the reference counts what the contract counts: 3 slivers written, the 1 of face 0 removed; of the 3, the
+    # one cut from face 2 is a new one
+    assert reference_plan_slivers(vertex_pos, face_vert, out_vpos, out_fvert[-3:], [0, 1, 2], [0, 2]) == (2, 1)
 
 
 def strokes_over(engine, pos, rng, strokes=4):

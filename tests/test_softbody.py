@@ -44,7 +44,6 @@ class Tissue:
         self.mesh = mesh
         self.soft = SoftBody(mesh, PhysicsParams(d=d, **params))
         self.engine = TearEngine(mesh, width=width)
-        self.eps = self.engine.tol.plane
         self.steps: list[tuple] = []  # (StepResult, swept quad (4, 3)) of every step that changed the mesh
         self._prev: dict = {}
 
@@ -59,7 +58,7 @@ class Tissue:
         quad = np.array([prev[0], prev[1], end - (n @ end - d) * n, tip - (n @ tip - d) * n])
         if before_update is not None:
             before_update(r)
-        self.soft.after_tear(r, self.eps)
+        self.soft.after_tear(r)
         self.steps.append((r, quad))
         return r
 
@@ -507,7 +506,7 @@ def run_against_reference(t: Tissue, strokes, pull_up: int | None = None) -> dic
         stroke_lips = {int(v): soft.lip_dir[v].copy() for v in np.flatnonzero(soft.lip_stroke == r.stroke)}
         expect = tear_update_reference(
             before, old, r.record.face_vert, r.record.face_bary, r.root_corners, r.removed_corners, r.plane,
-            r.lip_slots, r.lip_dirs, t.eps, {v: mesh.vertex_pos[v].copy() for v in range(mesh.vertex_count)},
+            r.lip_slots, r.lip_dirs, r.plane_tol, {v: mesh.vertex_pos[v].copy() for v in range(mesh.vertex_count)},
             soft.cut_history(r), stroke_lips)
         counts["steps"] += 1
         counts["new"] += expect["next_id"] - before["next_id"]
@@ -558,13 +557,13 @@ def test_tear_update_matches_reference_on_bunny(width):
 
 def slit_ends(t: Tissue) -> set:
     """Vertices on the tear itself that are no lip: the closed ends of a slit (and its snapped end points),
-    within the plane tolerance of a step's quad. They join the two sides, so they belong to both."""
+    within the plane tolerance a step was planned with of its quad. They join the two sides, so they belong to both."""
     pos = t.mesh.vertex_pos[: t.mesh.vertex_count]
     lips = {int(v) for r, _ in t.steps for v in r.lip_slots}
     out = set()
     for r, quad in t.steps:
         n, d = r.plane[:3], r.plane[3]
-        on = np.flatnonzero(np.abs(pos @ n - d) <= t.eps)
+        on = np.flatnonzero(np.abs(pos @ n - d) <= r.plane_tol)
         if not len(on):
             continue
         e1 = quad[1] - quad[0]
@@ -573,7 +572,7 @@ def slit_ends(t: Tissue) -> set:
         corners = np.stack([(quad - quad[0]) @ e1, (quad - quad[0]) @ e2], axis=1)
         xy = np.stack([(pos[on] - quad[0]) @ e1, (pos[on] - quad[0]) @ e2], axis=1)
         c = corners.mean(axis=0)  # grown by the tolerance, so a vertex snapped onto an edge counts
-        scale = 1.0 + t.eps / max(np.linalg.norm(corners - c, axis=1).min(), 1e-12)
+        scale = 1.0 + r.plane_tol / max(np.linalg.norm(corners - c, axis=1).min(), 1e-12)
         inside = in_hull_2d(xy, c + (corners - c) * scale)
         out |= {int(v) for v in on[inside]} - lips
     return out
@@ -602,7 +601,7 @@ def straddling(t: Tissue) -> list:
     slit end (see slit_ends), are not across it."""
     ends = slit_ends(t)
     near = nearest_steps(t)
-    return [(j, *b) for j, (r, quad) in enumerate(t.steps) for b in members_across(t.soft, r.plane, quad, t.eps)
+    return [(j, *b) for j, (r, quad) in enumerate(t.steps) for b in members_across(t.soft, r.plane, quad, r.plane_tol)
             if b[1] not in ends and b[2] not in ends and near[b[1]] == near[b[2]] == j]
 
 
@@ -907,3 +906,47 @@ def test_set_params_refuses_a_new_range():
     with pytest.raises(ValueError, match="^d is fixed"):
         soft.set_params(d=0.02)
     assert soft.params.d == SLAB_D and soft.set_params(d=SLAB_D, stiffness=900.0).stiffness == 900.0
+
+
+def test_a_step_planned_with_finer_snaps_splits_particles_by_its_own_plane_tolerance():
+    """Random strokes over a sphere (seed 234, width 0; the tear tests' strokes): a step is planned again with
+    finer snaps, and a vertex beside it lies within the engine's plane tolerance of the step's plane but beyond
+    the tolerance that plan used, so the tear left it on one side. The particle map follows the plan's
+    tolerance, as its reference twin does given it; with the engine's tolerance, as before, the vertex stayed in
+    particles on both sides (3 against 1)."""
+    import copy
+    import dataclasses
+
+    from test_tear import random_blades
+
+    from meshcheck import icosphere
+
+    pos, faces = icosphere(3, 0.05)
+    mesh = TissueMesh(pos, faces)
+    engine = TearEngine(mesh)
+    soft = SoftBody(mesh)
+    finer = differ = 0
+    for stroke in random_blades(pos, np.random.default_rng(234)):
+        for tip, end in stroke:
+            r = engine.step(BladeSample(tip, end, True))
+            if r.record.is_empty:
+                continue
+            if r.plane_tol == engine.tol.plane:
+                soft.after_tear(r)
+                continue
+            finer += 1
+            assert r.plane_tol in {t.plane for t in engine._finer}
+            old = int(r.record.vertex_ids.min()) if len(r.record.vertex_ids) else mesh.vertex_count
+            before = map_state(soft, old)
+            pos_v = {v: mesh.vertex_pos[v].copy() for v in range(mesh.vertex_count)}
+            stroke_lips = {int(v): soft.lip_dir[v].copy() for v in np.flatnonzero(soft.lip_stroke == r.stroke)}
+            expect = tear_update_reference(
+                before, old, r.record.face_vert, r.record.face_bary, r.root_corners, r.removed_corners, r.plane,
+                r.lip_slots, r.lip_dirs, r.plane_tol, pos_v, soft.cut_history(r), stroke_lips)
+            coarse = copy.deepcopy(soft)
+            coarse.after_tear(dataclasses.replace(r, plane_tol=engine.tol.plane))
+            soft.after_tear(r)
+            assert_map_matches(soft, before, expect)
+            differ += int((coarse.vm_n[: mesh.vertex_count] != soft.vm_n[: mesh.vertex_count]).sum())
+        engine.end_stroke()
+    assert finer >= 1 and differ >= 1

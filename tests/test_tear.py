@@ -259,20 +259,30 @@ def new_slivers(mesh, pos, faces) -> int:
     return sliver_count(*live(mesh)) - sliver_count(pos, faces)
 
 
+def strokes_with_finer_snaps_or_not(mesh_fn, seed, width):
+    """The tests' random strokes (seed ``seed``) over ``mesh_fn()``, torn by an engine with finer snaps to try
+    and by one without: the two engines."""
+    engines = []
+    for finer in (True, False):
+        pos, faces = mesh_fn()
+        engine = TearEngine(TissueMesh(pos, faces), width=width)
+        if not finer:
+            engine._finer = []
+        for stroke in random_blades(pos, np.random.default_rng(seed)):
+            for tip, end in stroke:
+                engine.step(BladeSample(tip, end, True))
+            engine.end_stroke()
+        engines.append(engine)
+    return engines
+
+
 def test_a_step_that_would_leave_a_sliver_is_planned_again_with_finer_snaps():
     """Random strokes over the thin plate (seed 41, width 0): one step's plan with the mesh's snaps writes a face
     under 1 degree that stays to the end; planned again with finer snaps, it writes none, and nothing else is
     lost. Without the second plan (an engine with no finer snaps to try), the face is left."""
     found = {}
-    for finer in (True, False):
-        pos, faces = thin_sheet()
-        engine = TearEngine(TissueMesh(pos, faces))
-        if not finer:
-            engine._finer = []
-        for stroke in random_blades(pos, np.random.default_rng(41)):
-            for tip, end in stroke:
-                engine.step(BladeSample(tip, end, True))
-            engine.end_stroke()
+    pos, faces = thin_sheet()
+    for finer, engine in zip((True, False), strokes_with_finer_snaps_or_not(thin_sheet, 41, 0.0)):
         assert engine.defects == 0
         found[finer] = (new_slivers(engine.mesh, pos, faces), engine.replanned, engine.slivers_left)
         if finer:
@@ -280,6 +290,17 @@ def test_a_step_that_would_leave_a_sliver_is_planned_again_with_finer_snaps():
             assert_original_vertices_unmoved(engine.mesh, pos)
     assert found[True] == (0, 1, 0)
     assert found[False][0] == 1 and found[False][2] == 1
+
+
+def test_a_step_no_finer_snap_mends_keeps_the_plan_with_the_meshs_own_snaps():
+    """Random strokes over the creased box (seed 8, width 2 mm): one step's plan writes a face under 1 degree
+    and so does every finer plan, none fewer. The engine keeps the first plan (the mesh's own snaps), not the
+    last it made: the run ends exactly as with no finer snaps to try (a mutation that keeps the last plan
+    leaves the tissue otherwise)."""
+    engine, without = strokes_with_finer_snaps_or_not(creased, 8, 0.002)
+    (pos_a, faces_a), (pos_b, faces_b) = live(engine.mesh), live(without.mesh)
+    assert (engine.replanned, engine.slivers_left) == (1, 1)
+    assert np.array_equal(pos_a, pos_b) and np.array_equal(faces_a, faces_b)
 
 
 def test_finer_tolerances_scale_every_snap_and_nothing_else():

@@ -372,7 +372,7 @@ class Session:
         clients had a moment to apply it (the delta does not depend on it), or until the next piece of work."""
         result, self._after_tear = self._after_tear, None
         if result is not None:
-            self.soft.after_tear(result, self.engine.tol.plane)
+            self.soft.after_tear(result)
             if self.skinned is not None:
                 self.skinned.after_tear(result.record, result.root_corners)
 

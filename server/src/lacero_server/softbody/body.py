@@ -353,7 +353,8 @@ class SoftBody:
 
     def cut_history(self, step: StepResult) -> np.ndarray:
         """The rows of the cut history a tear step is classified against: the last HISTORY_STEPS steps of its
-        stroke, this one last (rows of kernels.HISTORY_COLUMNS: plane, blade midpoints, blade direction).
+        stroke, this one last (rows of kernels.HISTORY_COLUMNS: plane, blade midpoints, blade direction, plane
+        tolerance).
         Changes nothing (after_tear keeps the history)."""
         buf, count = self._history.get(step.stroke, (None, 0))
         buf = np.zeros((HISTORY_STEPS, kernels.HISTORY_COLUMNS)) if buf is None else buf.copy()
@@ -362,10 +363,11 @@ class SoftBody:
     def _push_history(self, buf: np.ndarray, count: int, step: StepResult) -> int:
         if step.quad is None:  # a step from elsewhere: its plane alone
             buf[0, :4], buf[0, 4:] = step.plane, 0.0
+            buf[0, 13] = step.plane_tol
             return 1
-        return kernels.push_history(buf, count, step.plane, step.quad)
+        return kernels.push_history(buf, count, step.plane, step.quad, step.plane_tol)
 
-    def after_tear(self, step: StepResult, eps: float) -> None:
+    def after_tear(self, step: StepResult) -> None:
         """Update the particle map for one applied tear step (a :class:`StepResult` of the tear engine).
 
         New vertices join the particles of the vertices they were made from (the root face's corners, with the
@@ -376,8 +378,9 @@ class SoftBody:
         left with no particle takes a new one); members on the cut plane itself (a slit's closed ends) stay
         in both. The side of a member: the stroke's recent step whose blade passed nearest it gives the cut;
         a lip vertex of the stroke is on the side its fan faces, any other on the side of that step's plane
-        (within ``eps`` of it: on the plane). A vertex no live face references leaves its particles, and a
-        particle left with no vertices retires. Coupling pairs of the changed particles are rebuilt."""
+        (within the plane tolerance that step was planned with, its ``plane_tol``: on the plane). A vertex no
+        live face references leaves its particles, and a particle left with no vertices retires. Coupling pairs
+        of the changed particles are rebuilt."""
         record = step.record
         m = self.mesh
         entry = self._history.get(step.stroke)
@@ -402,7 +405,7 @@ class SoftBody:
             self._build_lists(2 * self._plist.shape[1])
         high = kernels.tear_update(
             old_count, m.vertex_count, record.vertex_ids, record.face_vert, record.face_bary, step.root_corners,
-            step.removed_corners, hist, step.stroke, step.lip_slots, step.lip_dirs, float(eps), self.rest_v,
+            step.removed_corners, hist, step.stroke, step.lip_slots, step.lip_dirs, self.rest_v,
             m.vertex_pos, self.ref, self.vm_part, self.vm_n, self.vm_raw, self.vm_w, self.p_rest, self.p_pos,
             self.p_vel, self.p_mark, self.p_count, self.p_alive, self.p_high, self._affected, self.lip_dir,
             self.lip_stroke, self._touched, self._plist, self._plen, self._vstamp, self._info)

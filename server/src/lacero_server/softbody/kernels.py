@@ -73,14 +73,16 @@ def update_pairs(pairs, pair_len, npairs, only, vm_part, vm_n, verts, p_rest):
 # The particle map after a tear step.
 
 
-#: columns of a cut-history row: plane n (3), d, blade midpoint before (3) and after (3), blade direction (3)
-HISTORY_COLUMNS = 13
+#: columns of a cut-history row: plane n (3), d, blade midpoint before (3) and after (3), blade direction (3),
+#: and the plane tolerance the step was planned with (a vertex nearer its plane lies on it)
+HISTORY_COLUMNS = 14
 
 
 @njit(cache=True, nogil=True)
-def push_history(buf, count, plane, quad):
-    """Append a step (its plane n, d and swept quad tip0, end0, end1, tip1) to a stroke's history ``buf``
-    (rows of HISTORY_COLUMNS, the oldest dropped when full). Returns the number of rows in use."""
+def push_history(buf, count, plane, quad, eps):
+    """Append a step (its plane n, d, swept quad tip0, end0, end1, tip1 and plane tolerance ``eps``) to a
+    stroke's history ``buf`` (rows of HISTORY_COLUMNS, the oldest dropped when full). Returns the number of rows
+    in use."""
     h = buf.shape[0]
     if count == h:
         for j in range(h - 1):
@@ -96,6 +98,7 @@ def push_history(buf, count, plane, quad):
         row[10 + a] = quad[1, a] - quad[0, a]
         bl += row[10 + a] * row[10 + a]
     row[3] = plane[3]
+    row[13] = eps
     bl = np.sqrt(bl)
     for a in range(3):
         row[10 + a] = row[10 + a] / bl if bl > 0 else 0.0
@@ -128,10 +131,10 @@ def nearest_step(x0, x1, x2, hist):
 
 
 @njit(cache=True, nogil=True)
-def _side(v, pos_v, hist, lip_dir, lip_stroke, stroke, eps):
+def _side(v, pos_v, hist, lip_dir, lip_stroke, stroke):
     """The side of this stroke's cut vertex v is on: +1, -1, or 0 on the cut plane itself. The cut near v is
     the stroke's step whose blade passed nearest; a lip vertex of this stroke is on the side its fan faces,
-    any other by the sign of its distance to that step's plane."""
+    any other by the sign of its distance to that step's plane, beyond that step's plane tolerance."""
     # every recent step's plane usually agrees on the side, and then no step needs to be picked
     lip = lip_stroke[v] == stroke
     side = 0
@@ -141,7 +144,7 @@ def _side(v, pos_v, hist, lip_dir, lip_stroke, stroke, eps):
             sj = 1 if s >= 0 else -1
         else:
             s = hist[j, 0] * pos_v[v, 0] + hist[j, 1] * pos_v[v, 1] + hist[j, 2] * pos_v[v, 2] - hist[j, 3]
-            sj = 1 if s > eps else (-1 if s < -eps else 0)
+            sj = 1 if s > hist[j, 13] else (-1 if s < -hist[j, 13] else 0)
         if j == 0:
             side = sj
         elif sj != side:
@@ -154,9 +157,9 @@ def _side(v, pos_v, hist, lip_dir, lip_stroke, stroke, eps):
         s = lip_dir[v, 0] * hist[j, 0] + lip_dir[v, 1] * hist[j, 1] + lip_dir[v, 2] * hist[j, 2]
         return 1 if s >= 0 else -1
     s = hist[j, 0] * pos_v[v, 0] + hist[j, 1] * pos_v[v, 1] + hist[j, 2] * pos_v[v, 2] - hist[j, 3]
-    if s > eps:
+    if s > hist[j, 13]:
         return 1
-    if s < -eps:
+    if s < -hist[j, 13]:
         return -1
     return 0
 
@@ -202,7 +205,7 @@ def _new_particle(p, q, p_alive, p_vel, p_mark, affected, disp):
 
 @njit(cache=True, nogil=True)
 def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, removed_corners, hist, stroke,
-                lip_slots, lip_dirs, eps, rest_v, pos_v, ref, vm_part, vm_n, vm_raw, vm_w, p_rest, p_pos, p_vel,
+                lip_slots, lip_dirs, rest_v, pos_v, ref, vm_part, vm_n, vm_raw, vm_w, p_rest, p_pos, p_vel,
                 p_mark, p_count, p_alive, p_high, affected, lip_dir, lip_stroke, touched, plist, plen, vstamp, info):
     """Update the particle map for one applied tear step (see SoftBody.after_tear for the rules).
 
@@ -324,7 +327,7 @@ def tear_update(old_count, nvert, new_ids, face_vert, face_bary, root_corners, r
             vstamp[v] = stamp
             if vm_n[v] == 0:
                 continue  # no face draws it any more
-            sv = _side(v, pos_v, hist, lip_dir, lip_stroke, stroke, eps)
+            sv = _side(v, pos_v, hist, lip_dir, lip_stroke, stroke)
             touched[ntouched] = v
             tside[ntouched] = sv
             ntouched += 1

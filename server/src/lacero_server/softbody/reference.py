@@ -136,7 +136,8 @@ def tear_update_reference(state: dict, old_count: int, face_vert, face_bary, roo
     The step is given as the tear engine reports it (record face corners and barycentric coordinates, the
     corners of each written face's root and of each removed face, the swept plane (n, d), the lips and their
     directions) and ``pos_v`` {vertex: xyz} (the positions the tear was made at). ``history`` is the stroke's
-    recent steps as SoftBody.cut_history gives them (this one last; None: this step alone) and
+    recent steps as SoftBody.cut_history gives them (this one last, each with its plane tolerance; None: this
+    step alone, with ``eps``) and
     ``stroke_lips`` {vertex: fan direction} the lips of the stroke's earlier steps. Returns the state after the
     step, with ``p_rest`` {particle: rest centroid} of every live particle and ``retired`` (the particles
     that lost their last vertex) added.
@@ -206,7 +207,7 @@ def tear_update_reference(state: dict, old_count: int, face_vert, face_bary, roo
     # a lip vertex of the stroke (this step's lips, or the earlier steps') by its fan's direction, others by
     # that step's plane
     if history is None:
-        history = np.concatenate([n_vec, [offset], np.zeros(9)])[None]
+        history = np.concatenate([n_vec, [offset], np.zeros(9), [eps]])[None]
     lips = dict(stroke_lips or {})
     for v, direction in zip(np.asarray(lip_slots), np.asarray(lip_dirs)):
         lips[int(v)] = np.asarray(direction, np.float64)
@@ -216,7 +217,7 @@ def tear_update_reference(state: dict, old_count: int, face_vert, face_bary, roo
         if v in lips:
             return 1 if float(np.dot(lips[v], row[:3])) >= 0 else -1
         s = float(np.dot(row[:3], pos_v[v])) - float(row[3])
-        return 1 if s > eps else (-1 if s < -eps else 0)
+        return 1 if s > row[13] else (-1 if s < -row[13] else 0)
 
     members = {p: set() for p in affected}
     for v, ws in raw.items():

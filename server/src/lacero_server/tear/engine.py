@@ -27,16 +27,18 @@ from ..tolerances import Tolerances
 from . import grid, kernels
 from .blade import NO_PREV, BoxEnd, PieceBuffers, new_box_end
 from .grid import FaceGrid, grid_insert
-from .plan import (CAND_FULL, N_INFO, NO_SWEEP, OUT_MIN, PLAN_NEED, PLAN_SLIVERS, PLAN_STATUS, PLANNED,
-                   flush_if_stale, plan_tear)
+from .plan import (CAND_FULL, N_INFO, NO_SWEEP, OUT_MIN, PLAN_NEED, PLAN_NEW_SLIVERS, PLAN_SLIVERS, PLAN_STATUS,
+                   PLANNED, flush_if_stale, plan_tear)
 
 log = logging.getLogger(__name__)
 
-#: A step whose plan would add faces under 1 degree to the mesh is planned again with its snap distances times
-#: each of these in turn, until one adds none; the plan that adds the fewest is kept (the first of equals). A
-#: snap that cleans one place puts a point a snap away from a feature in another: where the cut runs close beside
-#: a thin face, a point kept off the feature gives the room to mend it that one snapped onto it takes away. The
-#: first five mend most such steps; the rest, in between, mend a few more (1 in 20 000 random-stroke steps).
+#: A step whose plan would add faces under 1 degree to the mesh, one of them cut from a face that was none, is
+#: planned again with its snap distances times each of these in turn, until a plan adds none; the plan that adds
+#: the fewest is kept (the first of equals). A snap that cleans one place puts a point a snap away from a feature
+#: in another: where the cut runs close beside a thin face, a point kept off the feature gives the room to mend
+#: it that one snapped onto it takes away. The first five mend most such steps; the seven after them mend a few
+#: more (1 in 20 000 random-stroke steps). Pieces of a face that was under 1 degree already are no reason to plan
+#: again: on a tissue made of such faces every step would be planned thirteen times over.
 FINER_SNAPS = (0.7, 0.5, 0.35, 0.25, 0.125, 0.9, 0.8, 0.6, 0.42, 0.3, 0.18, 0.06)
 
 
@@ -80,6 +82,9 @@ class StepResult:
     lip_slots: np.ndarray = field(default_factory=lambda: _NO_LIPS[0])
     lip_dirs: np.ndarray = field(default_factory=lambda: _NO_LIPS[1])
     stroke: int = -1
+    #: the plane tolerance the step was planned with (the engine's, or a finer one: see FINER_SNAPS); a vertex
+    #: nearer the plane than this lies on it
+    plane_tol: float = 0.0
     #: (tip0, end0, end1, tip1, normal) of the swept quad; plane and quad are made from it when first asked for
     #: (by the particle map, after the delta is out)
     sweep: tuple | None = None
@@ -123,6 +128,7 @@ class TearEngine:
         self.record_lips = record_lips
         self.tol = tolerances or Tolerances.for_extent(mesh.extent())
         self._finer = [self.tol.finer(f) for f in FINER_SNAPS]
+        self._planned_with = self.tol  # the tolerances of the last plan
         #: steps planned again with finer snaps (see FINER_SNAPS), and of those, the steps that still add a face
         #: under 1 degree
         self.replanned = 0
@@ -196,7 +202,7 @@ class TearEngine:
         planned = self._plan(prev, sample, stroke)
         if not planned:  # a blade that did not move: keep tearing from where it was
             return StepResult(ChangeRecord.empty(self.mesh.version), 0)
-        if self._info[PLAN_SLIVERS] > 0:
+        if self._info[PLAN_SLIVERS] > 0 and self._info[PLAN_NEW_SLIVERS] > 0:
             self._plan_finer(prev, sample, stroke)
         stroke.prev = sample
         if self.width > 0:
@@ -210,7 +216,8 @@ class TearEngine:
 
     def _plan_finer(self, prev: BladeSample, sample: BladeSample, stroke: _Stroke) -> None:
         """Plan the step again with finer snaps (:data:`FINER_SNAPS`) and keep the plan that adds the fewest faces
-        under 1 degree; called when the plan with the mesh's own tolerances adds any."""
+        under 1 degree; called when the plan with the mesh's own tolerances adds any, one of them new (cut from a
+        face that was none)."""
         self.replanned += 1
         best, best_tol, last = int(self._info[PLAN_SLIVERS]), None, None
         for tol in self._finer:
@@ -233,6 +240,7 @@ class TearEngine:
         cut pieces in ``self._pieces``. It changes nothing else, so a step may be planned again."""
         m, g, b = self.mesh, self.grid, self._pieces
         tol = tol or self.tol
+        self._planned_with = tol
         if len(self._vmap) < m.vertex_capacity:
             self._vmap = np.full(m.vertex_capacity, -1, np.int32)
         p = stroke.box_end or NO_PREV
@@ -281,7 +289,8 @@ class TearEngine:
                 self._lips.append((lip_slots, lip_dirs, stroke, (0.5 * (prev.tip + prev.end),
                                                                  self._pieces.motion.copy(), u0)))
         return StepResult(record, defects, root_corners, removed_corners, lip_slots, lip_dirs, stroke,
-                          (prev.tip, prev.end, sample.end, sample.tip, self._pieces.normal.copy()))
+                          self._planned_with.plane, (prev.tip, prev.end, sample.end, sample.tip,
+                                                     self._pieces.normal.copy()))
 
     def rebuild_grid(self) -> None:
         """Re-enter every face at its current position (after the tissue moved) and reset the slack."""

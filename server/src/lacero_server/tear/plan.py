@@ -36,7 +36,8 @@ PLAN_NEED = 2  # the output rows the plan was (or would have been) given
 PLAN_PIECES = 3
 PLAN_BOXES = 4
 PLAN_SLIVERS = 5  # faces under 1 degree the plan writes, less those it removes (see plan_slivers)
-N_INFO = 6
+PLAN_NEW_SLIVERS = 6  # faces under 1 degree the plan writes in a root that is none (see plan_slivers)
+N_INFO = 7
 
 #: the fewest output rows a plan is given (a power of two); it gets the smallest power of two that is at
 #: least OUT_PER_CANDIDATE rows per candidate face plus OUT_MIN
@@ -55,11 +56,14 @@ def plan_need(ncand, need_min):
 
 
 @njit(cache=True, nogil=True)
-def plan_slivers(vertex_pos, face_vert, out_vpos, out_fvert, nout, out_removed, nrem):
+def plan_slivers(vertex_pos, face_vert, out_vpos, out_fvert, out_froot, nout, out_removed, nrem):
     """Faces with an angle under 1 degree among the ``nout`` faces a plan writes, less those among the ``nrem``
-    faces it removes: how many the step would add to the mesh. A written face's corner ``v`` is vertex slot
-    ``v`` when ``v >= 0``, else the plan's new vertex ``-v - 1`` (row ``-v - 1`` of ``out_vpos``)."""
+    faces it removes: how many the step would add to the mesh; and how many of the written ones have a root
+    (``out_froot``, a face of the mesh) with no angle under 1 degree. A written face's corner ``v`` is vertex
+    slot ``v`` when ``v >= 0``, else the plan's new vertex ``-v - 1`` (row ``-v - 1`` of ``out_vpos``).
+    Returns (added, written in a root that is no sliver)."""
     n = 0
+    fresh = 0
     pts = np.empty((3, 3))
     for i in range(nout):
         for c in range(3):
@@ -68,12 +72,16 @@ def plan_slivers(vertex_pos, face_vert, out_vpos, out_fvert, nout, out_removed, 
                 pts[c, k] = vertex_pos[v, k] if v >= 0 else out_vpos[-v - 1, k]
         if _sin_min_angle(pts[0], pts[1], pts[2]) < _SIN_1DEG:
             n += 1
+            r = out_froot[i]
+            if _sin_min_angle(vertex_pos[face_vert[r, 0]], vertex_pos[face_vert[r, 1]],
+                              vertex_pos[face_vert[r, 2]]) >= _SIN_1DEG:
+                fresh += 1
     for i in range(nrem):
         f = out_removed[i]
         if _sin_min_angle(vertex_pos[face_vert[f, 0]], vertex_pos[face_vert[f, 1]],
                           vertex_pos[face_vert[f, 2]]) < _SIN_1DEG:
             n -= 1
-    return n
+    return n, fresh
 
 
 @njit(cache=True, nogil=True)
@@ -87,7 +95,7 @@ def plan_tear(tip0, end0, tip1, end1, width, has_prev, prev_plane, prev_tip_con,
     """Cut pieces (arguments as :func:`pieces_kernel`), then the alive faces near them (as :func:`grid_query`,
     into ``cand``), then the plan over those (as :func:`plan_step`, on the first :func:`plan_need` rows of the
     output buffers). ``info`` (int64 (N_INFO,)) says how far it got and, for a whole plan, how many faces under 1
-    degree it adds (:func:`plan_slivers`); ``counts`` is the plan's."""
+    degree it adds and how many it writes in a root that is none (:func:`plan_slivers`); ``counts`` is the plan's."""
     for k in range(N_INFO):
         info[k] = 0
     for k in range(N_COUNTS):
@@ -120,8 +128,8 @@ def plan_tear(tip0, end0, tip1, end1, width, has_prev, prev_plane, prev_tip_con,
               out_fbary[: 4 * need], out_removed[: 4 * need], out_lip_v[: 2 * need], out_lip_dir[: 2 * need],
               counts)
     if counts[STATUS] == OK:
-        info[PLAN_SLIVERS] = plan_slivers(vertex_pos, face_vert, out_vpos, out_fvert, counts[N_FACES_OUT],
-                                          out_removed, counts[N_REMOVED])
+        info[PLAN_SLIVERS], info[PLAN_NEW_SLIVERS] = plan_slivers(
+            vertex_pos, face_vert, out_vpos, out_fvert, out_froot, counts[N_FACES_OUT], out_removed, counts[N_REMOVED])
 
 
 def flush_if_stale(dispatcher, sources) -> bool:

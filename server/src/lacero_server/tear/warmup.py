@@ -30,7 +30,7 @@ def warm_up() -> float:
             tip = np.array([x, 0.001 * x, -0.003])
             r = engine.step(BladeSample(tip, tip + np.array([0.0, 0.0, 0.01]), True))
             if not r.record.is_empty:
-                soft.after_tear(r, engine.tol.plane)
+                soft.after_tear(r)
                 rec = r.record
                 pos32 = rec.vertex_pos.astype(np.float32)
                 frames.wrote(rec.vertex_ids, pos32)
