@@ -50,6 +50,7 @@ from test_tear import RANDOM_MESHES, random_blades  # noqa: E402
 
 from lacero_server.mesh.tissue import TissueMesh  # noqa: E402
 from lacero_server.tear.engine import BladeSample, TearEngine  # noqa: E402
+from lacero_server.tear.warmup import freeze_loaded, warm_up  # noqa: E402
 
 SHARED = REPO.parent / "shared" / "models"
 GENERATED = [("sphere", 0.002), ("creased", 0.002), ("creased", 0.0), ("thin plate", 0.0)]
@@ -161,6 +162,8 @@ def main() -> int:
         ap.error("--seeds and --generated-seeds must be >= 0")
     t0 = time.perf_counter()
     mach = common.machine()
+    warm_up()  # the kernels loaded (or compiled) before the first step is timed
+    freeze_loaded()
     common.print_machine(mach)
     base_engine, sha = None, None
     if args.base:
