@@ -113,8 +113,8 @@ def written_slivers(mesh, record) -> int:
     return sliver_count(mesh.vertex_pos, record.face_vert) if len(record.face_ids) else 0
 
 
-#: the wall time of each step (ms), of the steps planned again with finer snaps and of the others
-times_again, times = [[]], [[]]
+#: the wall time of each step (ms): of the steps planned again with finer snaps, and of the others
+STEP_MS = {"planned_again": [], "others": []}
 
 
 def run(pos, faces, rng, width, base_engine=None) -> dict:
@@ -131,7 +131,7 @@ def run(pos, faces, rng, width, base_engine=None) -> dict:
             again = engine.replanned
             t0 = time.perf_counter()
             record = engine.step(BladeSample(tip, end, True)).record
-            (times_again if engine.replanned > again else times)[0].append((time.perf_counter() - t0) * 1e3)
+            STEP_MS["planned_again" if engine.replanned > again else "others"].append((time.perf_counter() - t0) * 1e3)
             n = written_slivers(engine.mesh, record)
             if n or (nb is not None and nb != n):
                 listed.append([steps, n, nb])
@@ -204,7 +204,7 @@ def main() -> int:
             row[k] = row.get(k, 0) + v
         listed += [{"case": key, "seed": seed, "sample": i, "written": n, "by_base": nb} for i, n, nb in at]
     total = {k: sum(row.get(k, 0) for row in rows.values()) for k in next(iter(rows.values()))}
-    step_ms = {"others": common.summary(times[0]), "planned_again": common.summary(times_again[0])}
+    step_ms = {name: common.summary(values) for name, values in STEP_MS.items()}
     res = {"bench": "slivers", "machine": mach, "base": sha, "cases": rows, "total": total, "step_ms": step_ms,
            "steps": listed, "bench_seconds": round(time.perf_counter() - t0, 1)}
     head = ["case", "runs", "steps", "faces < 1 deg written", "left in the output (runs)",

@@ -127,7 +127,7 @@ def reference_plan_slivers(vertex_pos, face_vert, out_vpos, out_fvert, out_froot
                        out_vpos[np.maximum(-out_fvert - 1, 0)]) if len(out_fvert) else np.zeros((0, 3, 3))
     thin = triangle_min_angles_deg(corners) < 1.0
     fresh = int((thin & (triangle_min_angles_deg(vertex_pos[face_vert[np.asarray(out_froot, int)]]) >= 1.0)).sum())
-    return triangle_slivers(corners) - triangle_slivers(vertex_pos[face_vert[removed]]), fresh
+    return int(thin.sum()) - triangle_slivers(vertex_pos[face_vert[removed]]), fresh
 
 
 def test_plan_slivers_matches_its_reference():

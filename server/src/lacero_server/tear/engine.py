@@ -128,7 +128,6 @@ class TearEngine:
         self.record_lips = record_lips
         self.tol = tolerances or Tolerances.for_extent(mesh.extent())
         self._finer = [self.tol.finer(f) for f in FINER_SNAPS]
-        self._planned_with = self.tol  # the tolerances of the last plan
         #: steps planned again with finer snaps (see FINER_SNAPS), and of those, the steps that still add a face
         #: under 1 degree
         self.replanned = 0
@@ -202,22 +201,23 @@ class TearEngine:
         planned = self._plan(prev, sample, stroke)
         if not planned:  # a blade that did not move: keep tearing from where it was
             return StepResult(ChangeRecord.empty(self.mesh.version), 0)
+        tol = self.tol
         if self._info[PLAN_SLIVERS] > 0 and self._info[PLAN_NEW_SLIVERS] > 0:
-            self._plan_finer(prev, sample, stroke)
+            tol = self._plan_finer(prev, sample, stroke)
         stroke.prev = sample
         if self.width > 0:
             stroke.box_end, stroke.spare = stroke.spare, stroke.box_end
         u0 = stroke.length
         mx, my, mz = self._pieces.motion.tolist()
         stroke.length += math.sqrt(mx * mx + my * my + mz * mz)
-        return self._tear(prev, sample, u0, stroke.index)
+        return self._tear(prev, sample, u0, stroke.index, tol.plane)
 
     # -- internals -------------------------------------------------------------------------------------------
 
-    def _plan_finer(self, prev: BladeSample, sample: BladeSample, stroke: _Stroke) -> None:
+    def _plan_finer(self, prev: BladeSample, sample: BladeSample, stroke: _Stroke) -> Tolerances:
         """Plan the step again with finer snaps (:data:`FINER_SNAPS`) and keep the plan that adds the fewest faces
         under 1 degree; called when the plan with the mesh's own tolerances adds any, one of them new (cut from a
-        face that was none)."""
+        face that was none). Returns the tolerances of the plan kept."""
         self.replanned += 1
         best, best_tol, last = int(self._info[PLAN_SLIVERS]), None, None
         for tol in self._finer:
@@ -232,6 +232,7 @@ class TearEngine:
             self.slivers_left += 1
         if last is not best_tol:  # the buffers hold the last plan: make the best one again
             self._plan(prev, sample, stroke, best_tol)
+        return best_tol or self.tol
 
     def _plan(self, prev: BladeSample, sample: BladeSample, stroke: _Stroke, tol: Tolerances | None = None) -> bool:
         """Plan the step from ``prev`` to ``sample`` (see :func:`plan_tear`) with the snap distances of ``tol``
@@ -240,7 +241,6 @@ class TearEngine:
         cut pieces in ``self._pieces``. It changes nothing else, so a step may be planned again."""
         m, g, b = self.mesh, self.grid, self._pieces
         tol = tol or self.tol
-        self._planned_with = tol
         if len(self._vmap) < m.vertex_capacity:
             self._vmap = np.full(m.vertex_capacity, -1, np.int32)
         p = stroke.box_end or NO_PREV
@@ -271,7 +271,7 @@ class TearEngine:
             else:  # OUT_FULL
                 self._alloc_out(int(info[PLAN_NEED]))
 
-    def _tear(self, prev: BladeSample, sample: BladeSample, u0: float, stroke: int) -> StepResult:
+    def _tear(self, prev: BladeSample, sample: BladeSample, u0: float, stroke: int, plane_tol: float) -> StepResult:
         m = self.mesh
         c = self._counts.tolist()
         nnew, nout, nrem, nlip, defects = (c[kernels.N_NEW_VERTICES], c[kernels.N_FACES_OUT], c[kernels.N_REMOVED],
@@ -289,8 +289,7 @@ class TearEngine:
                 self._lips.append((lip_slots, lip_dirs, stroke, (0.5 * (prev.tip + prev.end),
                                                                  self._pieces.motion.copy(), u0)))
         return StepResult(record, defects, root_corners, removed_corners, lip_slots, lip_dirs, stroke,
-                          self._planned_with.plane, (prev.tip, prev.end, sample.end, sample.tip,
-                                                     self._pieces.normal.copy()))
+                          plane_tol, (prev.tip, prev.end, sample.end, sample.tip, self._pieces.normal.copy()))
 
     def rebuild_grid(self) -> None:
         """Re-enter every face at its current position (after the tissue moved) and reset the slack."""

@@ -56,6 +56,13 @@ def plan_need(ncand, need_min):
 
 
 @njit(cache=True, nogil=True)
+def _is_sliver(vertex_pos, face_vert, f):
+    """Whether face slot f of the mesh has an angle under 1 degree."""
+    return _sin_min_angle(vertex_pos[face_vert[f, 0]], vertex_pos[face_vert[f, 1]],
+                          vertex_pos[face_vert[f, 2]]) < _SIN_1DEG
+
+
+@njit(cache=True, nogil=True)
 def plan_slivers(vertex_pos, face_vert, out_vpos, out_fvert, out_froot, nout, out_removed, nrem):
     """Faces with an angle under 1 degree among the ``nout`` faces a plan writes, less those among the ``nrem``
     faces it removes: how many the step would add to the mesh; and how many of the written ones have a root
@@ -72,14 +79,10 @@ def plan_slivers(vertex_pos, face_vert, out_vpos, out_fvert, out_froot, nout, ou
                 pts[c, k] = vertex_pos[v, k] if v >= 0 else out_vpos[-v - 1, k]
         if _sin_min_angle(pts[0], pts[1], pts[2]) < _SIN_1DEG:
             n += 1
-            r = out_froot[i]
-            if _sin_min_angle(vertex_pos[face_vert[r, 0]], vertex_pos[face_vert[r, 1]],
-                              vertex_pos[face_vert[r, 2]]) >= _SIN_1DEG:
+            if not _is_sliver(vertex_pos, face_vert, out_froot[i]):
                 fresh += 1
     for i in range(nrem):
-        f = out_removed[i]
-        if _sin_min_angle(vertex_pos[face_vert[f, 0]], vertex_pos[face_vert[f, 1]],
-                          vertex_pos[face_vert[f, 2]]) < _SIN_1DEG:
+        if _is_sliver(vertex_pos, face_vert, out_removed[i]):
             n -= 1
     return n, fresh
 
