@@ -1536,6 +1536,36 @@ def test_a_cap_whose_apex_has_faces_the_step_does_not_see_goes_only_where_its_fa
     assert lf_alive[1:len(tris)].all() and not lf_changed[1:].any() and cnt[0] == len(SHAVE_XY)
 
 
+@pytest.mark.parametrize("held", [False, True])
+def test_a_cap_takes_the_shred_that_hangs_by_it(held):
+    """After random strokes on spot (2 mm gap, seeds 87 and 92): the cap (A, B, X) lies on the gap's side, and
+    the face across its short edge XB, (X, B, C), has nothing across its other two edges: a strip between the
+    gap and an older hole that hangs by the cap alone (the tissue goes on at A only through a vertex, face
+    (A, D, E)). Taking the cap would leave it afloat, so it goes too. Where a face the step does not see lies
+    across BC ("held"), the strip is no shred and both stay."""
+    from lacero_server.tear import kernels
+    cap = 1e-3
+    xy = {"A": (0.0, 0.0), "B": (12.0, 0.0), "X": (5.0, 0.1), "C": (9.0, 0.4), "D": (-6.0, 3.0), "E": (-6.0, -3.0),
+          "F": (10.0, -3.0)}
+    tris = [(("A", "B", "X"), 0), (("X", "B", "C"), 1), (("A", "D", "E"), 2)]
+    loc, _, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt = \
+        planar_local_mesh(xy, [t for t, _ in tris], tris, cap, changed=())
+    lv_glob[loc["X"]] = -1  # made by the step: every face at it is local
+    assert kernels._sin_min_angle(*lv_pos[lf_v[0]]) < kernels._SIN_1DEG
+    vertex_pos = lv_pos[:len(xy)].copy()
+    face_vert = np.array([[loc[g] for g in t] for t, _ in tris] + ([[loc["C"], loc["B"], loc["F"]]] if held else []),
+                         np.int32)
+    queried = np.arange(len(face_vert), dtype=np.int32)
+    cand = queried[:len(tris)]
+    box = np.array([[0.0, 1.0, 0.0, -1.5 * cap, 1.0 * cap]])  # the slab y in [-2.5, -0.5] snap caps
+    assert not any(kernels._all_faces_local(lv_pos, lv_glob, loc[g], box[:, :4], box, 1, np.full(3, -1.0),
+                                            np.full(3, 1.0), 0.0) for g in "ABC")
+    kernels._shave_caps(vertex_pos, face_vert, queried, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt,
+                        box[:, :4], box, 1, np.full(3, -1.0), np.full(3, 1.0), 0.0, cap)
+    assert list(lf_alive[:3]) == [held, held, True] and list(lf_changed[:3]) == [not held, not held, False]
+    assert cnt[0] == len(xy) and cnt[1] == len(tris)
+
+
 @pytest.mark.parametrize("case", ["apex beyond a snap cap", "long edge inside"])
 def test_a_cap_is_not_shaved_where_that_would_reach_too_far(case):
     cap = 1e-3

@@ -3592,6 +3592,16 @@ def _has_local_neighbour(lf_v, lf_alive, start, vf, g):
 
 
 @njit(cache=True, nogil=True)
+def _loose(vertex_pos, face_vert, queried, lv_pos, lv_glob, lf_v, g, planes, boxes, nboxes, lo, hi, near):
+    """Whether local face g, with no alive local face across any edge, has none at all (:func:`_none_beyond`)."""
+    for j in range(3):
+        if not _none_beyond(vertex_pos, face_vert, queried, lv_pos, lv_glob, lf_v[g, j], lf_v[g, (j + 1) % 3],
+                            planes, boxes, nboxes, lo, hi, near):
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
 def _shave_caps(vertex_pos, face_vert, queried, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, planes,
                 boxes, nboxes, lo, hi, near, snap_cap):
     """Beside a gap, remove every cap under 1 degree whose long edge lies on the tissue's boundary and whose
@@ -3601,11 +3611,14 @@ def _shave_caps(vertex_pos, face_vert, queried, cand, lv_pos, lv_glob, lf_v, lf_
     would leave two boundaries touching at it: the apex then gets one vertex per fan of faces left around it,
     at the same place, as a width-0 tear's lips do. An apex with faces the step does not see (an older vertex
     away from the gap) must have a closed fan (:func:`_closed_fan`): taking the cap opens it. A face across the
-    cap's short edges must keep a neighbour. Returns 0, or FULL_VERTICES when no vertex was left for a fan (the
+    cap's short edges must keep a neighbour, or have none at all once the cap goes: then it is a shred that hung
+    by the cap (a strip between the gap and an older hole, narrower than a snap), and goes with it, as the ones
+    :func:`_remove_shreds` finds do. Returns 0, or FULL_VERTICES when no vertex was left for a fan (the
     cap is kept then)."""
     start, vf = _vertex_faces(lf_v, lf_alive, cnt[0], cnt[1])
     fs = np.empty(0, np.int64)
     lab = np.empty(0, np.int64)
+    shreds = np.empty(3, np.int64)
     for f in range(cnt[1]):
         if not lf_alive[f]:
             continue
@@ -3633,23 +3646,36 @@ def _shave_caps(vertex_pos, face_vert, queried, cand, lv_pos, lv_glob, lf_v, lf_
             fs = np.empty(2 * m, np.int64)
             lab = np.empty(2 * m, np.int64)
         lf_alive[f] = False
-        n, nfan = _fans_at(lf_v, lf_alive, start, vf, x, fs, lab)
         afloat = False
+        nshred = 0
+        if local:
+            for j in range(3):  # a face across the cap's short edges must keep a neighbour the step can see
+                g = _partner_at(lf_v, lf_alive, start, vf, lf_v[f, j], lf_v[f, (j + 1) % 3])
+                if g < 0 or _has_local_neighbour(lf_v, lf_alive, start, vf, g):
+                    continue
+                if _loose(vertex_pos, face_vert, queried, lv_pos, lv_glob, lf_v, g, planes, boxes, nboxes, lo, hi,
+                          near):
+                    lf_alive[g] = False  # or has none at all: a shred, which goes too
+                    shreds[nshred] = g
+                    nshred += 1
+                else:
+                    afloat = True
+        n, nfan = _fans_at(lf_v, lf_alive, start, vf, x, fs, lab)
         if not local:
             # a closed fan opened: one fan, through faces the step does not see, and a face across a short edge
             # keeps the one across its other edge at x
             nfan = 1
-        else:
-            for j in range(3):  # a face across the cap's short edges must keep a neighbour the step can see
-                g = _partner_at(lf_v, lf_alive, start, vf, lf_v[f, j], lf_v[f, (j + 1) % 3])
-                if g >= 0 and not _has_local_neighbour(lf_v, lf_alive, start, vf, g):
-                    afloat = True
-        if n == 0 or afloat or cnt[0] + nfan - 1 > lv_pos.shape[0]:
-            lf_alive[f] = True  # the apex or a face would be left alone, or no vertex is left for a fan
+        if (n == 0 and nshred == 0) or afloat or cnt[0] + nfan - 1 > lv_pos.shape[0]:
+            # the apex or a face would be left alone, or no vertex is left for a fan
+            lf_alive[f] = True
+            for k in range(nshred):
+                lf_alive[shreds[k]] = True
             if n > 0 and not afloat:
                 return FULL_VERTICES
             continue
         lf_changed[f] = True
+        for k in range(nshred):
+            lf_changed[shreds[k]] = True
         for k in range(1, nfan):
             y = _new_vertex(lv_pos, lv_glob, cnt, lv_pos[x])
             for j in range(n):
