@@ -12,8 +12,10 @@ changes every later one. So the main figure here is per step: the faces under 1 
 step's record writes (a later step often cuts such a face again). The contract itself is about the output, so
 each case also gives the faces under 1 degree left at the end of its runs beyond the input's
 (``left_in_output``), and how many runs left any (``runs_left_with_any``). A step whose plan would add such a
-face is planned again with finer snaps (``engine.FINER_SNAPS``): ``planned_again`` counts those steps, and
-``planned_again_still_adding`` those where no finer plan adds none.
+face is planned again with finer snaps (``engine.FINER_SNAPS``), and so is one whose plan leaves part of a chord
+uncut: ``planned_again`` counts those steps, ``planned_again_still_adding`` those where no finer plan adds no
+such face, ``defects`` the chord walks that gave up in the plans kept, and ``faces_afloat`` the faces left
+with no neighbour beyond the input's.
 
 With ``--base REV``, each step is also torn by REV's engine (a copy of ``lacero_server`` from git, renamed
 ``lacero_base``, with its own numba cache under ``~/.cache/lacero/bench_slivers/``) from the same state, a deep
@@ -45,7 +47,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "tests"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
-from meshcheck import sliver_count  # noqa: E402
+from meshcheck import isolated_face_count, sliver_count  # noqa: E402
 from test_tear import RANDOM_MESHES, random_blades  # noqa: E402
 
 from lacero_server.mesh.tissue import TissueMesh  # noqa: E402
@@ -146,7 +148,8 @@ def run(pos, faces, rng, width, base_engine=None) -> dict:
     extra = sliver_count(m.vertex_pos, m.face_vert[m.alive_faces()]) - sliver_count(pos, faces)
     out = {"steps": steps, "slivers_written": here, "left_in_output": max(extra, 0),
            "runs_left_with_any": int(extra > 0), "planned_again": engine.replanned,
-           "planned_again_still_adding": engine.slivers_left}
+           "planned_again_still_adding": engine.slivers_left, "defects": engine.defects,
+           "faces_afloat": max(isolated_face_count(m.face_vert[m.alive_faces()]) - isolated_face_count(faces), 0)}
     if base_engine is not None:
         out.update(base_slivers_written=base, steps_differing=differ, steps_worse=worse)
     return out, listed
@@ -208,14 +211,14 @@ def main() -> int:
     res = {"bench": "slivers", "machine": mach, "base": sha, "cases": rows, "total": total, "step_ms": step_ms,
            "steps": listed, "bench_seconds": round(time.perf_counter() - t0, 1)}
     head = ["case", "runs", "steps", "faces < 1 deg written", "left in the output (runs)",
-            "planned again (still adding)"] + (
+            "planned again (still adding)", "defects", "faces afloat"] + (
         ["by base", "steps differing", "steps worse"] if sha else [])
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
     for key, row in [*rows.items(), ("total", total)]:
         cells = [key, row["runs"], row["steps"], row["slivers_written"],
                  f"{row['left_in_output']} ({row['runs_left_with_any']})",
-                 f"{row['planned_again']} ({row['planned_again_still_adding']})"]
+                 f"{row['planned_again']} ({row['planned_again_still_adding']})", row["defects"], row["faces_afloat"]]
         if sha:
             cells += [row["base_slivers_written"], row["steps_differing"], row["steps_worse"]]
         print("| " + " | ".join(str(c) for c in cells) + " |")

@@ -507,6 +507,19 @@ def test_random_strokes_on_the_shared_models_tear_every_chord(name):
         assert isolated_face_count(live(mesh)[1]) <= isolated_face_count(faces), f"seed {seed}: a face afloat"
 
 
+@pytest.mark.parametrize("seed", [102, 124])
+def test_a_step_whose_chord_walk_gives_up_is_planned_again_with_finer_snaps(seed):
+    """Random strokes on the shared bunny with a 2 mm gap (seeds 102 and 124): one step's plan with the mesh's
+    snaps leaves part of a chord uncut (a defect); planned again with finer snaps (0.7 and 0.5 of them), it has
+    none. Without the second plan (an engine with no finer snaps to try) the defect stays."""
+    tm = trimesh.load(shared_model("bunny_3365.obj"), process=False)
+    pos, faces = np.asarray(tm.vertices, float), np.asarray(tm.faces)
+    engine, without = strokes_with_finer_snaps_or_not(lambda: (pos, faces), seed, 0.002)
+    assert engine.defects == 0 and engine.replanned >= 1
+    assert without.defects == 1
+    assert_valid(engine.mesh, pos, faces)
+
+
 def centroids_inside_gaps(mesh, results, width, margin) -> int:
     """Live faces whose centroid lies deeper than ``margin`` inside a step's gap: within width/2 - margin of its
     swept plane and more than margin inside its swept quad (the gap as the issue defines it)."""

@@ -34,11 +34,13 @@ log = logging.getLogger(__name__)
 
 #: A step whose plan would add faces under 1 degree to the mesh, one of them cut from a face that was none, is
 #: planned again with its snap distances times each of these in turn, until a plan adds none; the plan that adds
-#: the fewest is kept (the first of equals). A snap that cleans one place puts a point a snap away from a feature
-#: in another: where the cut runs close beside a thin face, a point kept off the feature gives the room to mend
-#: it that one snapped onto it takes away. The first five mend most such steps; the seven after them mend a few
-#: more (1 in 20 000 random-stroke steps). Pieces of a face that was under 1 degree already are no reason to plan
-#: again: on a tissue made of such faces every step would be planned thirteen times over.
+#: the fewest is kept (the first of equals). So is a step whose plan has a chord walk that gave up (a defect:
+#: part of a chord left uncut), until a plan has none; fewer defects count before fewer faces. A snap that
+#: cleans one place puts a point a snap away from a feature in another: where the cut runs close beside a thin
+#: face, a point kept off the feature gives the room to mend it that one snapped onto it takes away. The first
+#: five mend most such steps; the seven after them mend a few more (1 in 20 000 random-stroke steps). Pieces of
+#: a face that was under 1 degree already are no reason to plan again: on a tissue made of such faces every step
+#: would be planned thirteen times over.
 FINER_SNAPS = (0.7, 0.5, 0.35, 0.25, 0.125, 0.9, 0.8, 0.6, 0.42, 0.3, 0.18, 0.06)
 
 
@@ -202,8 +204,9 @@ class TearEngine:
         if not planned:  # a blade that did not move: keep tearing from where it was
             return StepResult(ChangeRecord.empty(self.mesh.version), 0)
         tol = self.tol
-        if self._info[PLAN_SLIVERS] > 0 and self._info[PLAN_NEW_SLIVERS] > 0:
-            tol = self._plan_finer(prev, sample, stroke)
+        slivers = self._info[PLAN_SLIVERS] > 0 and self._info[PLAN_NEW_SLIVERS] > 0
+        if slivers or self._counts[kernels.N_DEFECTS] > 0:
+            tol = self._plan_finer(prev, sample, stroke, slivers)
         stroke.prev = sample
         if self.width > 0:
             stroke.box_end, stroke.spare = stroke.spare, stroke.box_end
@@ -214,21 +217,27 @@ class TearEngine:
 
     # -- internals -------------------------------------------------------------------------------------------
 
-    def _plan_finer(self, prev: BladeSample, sample: BladeSample, stroke: _Stroke) -> Tolerances:
-        """Plan the step again with finer snaps (:data:`FINER_SNAPS`) and keep the plan that adds the fewest faces
-        under 1 degree; called when the plan with the mesh's own tolerances adds any, one of them new (cut from a
-        face that was none). Returns the tolerances of the plan kept."""
+    def _plan_finer(self, prev: BladeSample, sample: BladeSample, stroke: _Stroke, slivers: bool) -> Tolerances:
+        """Plan the step again with finer snaps (:data:`FINER_SNAPS`) and keep the plan with the fewest chord walks
+        that gave up (defects), then the fewest faces under 1 degree added; called when the plan with the mesh's
+        own tolerances has a defect, or (``slivers``) adds such a face, one of them new (cut from a face that was
+        none). Stops at the first plan with no defect that (if ``slivers``) adds none. Returns the tolerances of
+        the plan kept."""
         self.replanned += 1
-        best, best_tol, last = int(self._info[PLAN_SLIVERS]), None, None
+
+        def score():
+            return int(self._counts[kernels.N_DEFECTS]), int(self._info[PLAN_SLIVERS])
+
+        best, best_tol, last = score(), None, None
         for tol in self._finer:
             self._plan(prev, sample, stroke, tol)
             last = tol
-            n = int(self._info[PLAN_SLIVERS])
-            if n < best:
-                best, best_tol = n, tol
-            if n <= 0:
+            s = score()
+            if s < best:
+                best, best_tol = s, tol
+            if s[0] == 0 and (s[1] <= 0 or not slivers):
                 break
-        if best > 0:
+        if slivers and best[1] > 0:
             self.slivers_left += 1
         if last is not best_tol:  # the buffers hold the last plan: make the best one again
             self._plan(prev, sample, stroke, best_tol)
