@@ -935,7 +935,7 @@ def test_a_step_planned_with_finer_snaps_splits_particles_by_its_own_plane_toler
                 soft.after_tear(r)
                 continue
             finer += 1
-            assert r.plane_tol in {t.plane for t in engine._finer}
+            assert r.plane_tol in {t.plane for t in engine._replan_tols}
             old = int(r.record.vertex_ids.min()) if len(r.record.vertex_ids) else mesh.vertex_count
             before = map_state(soft, old)
             pos_v = {v: mesh.vertex_pos[v].copy() for v in range(mesh.vertex_count)}

@@ -267,7 +267,7 @@ def strokes_with_finer_snaps_or_not(mesh_fn, seed, width):
         pos, faces = mesh_fn()
         engine = TearEngine(TissueMesh(pos, faces), width=width)
         if not finer:
-            engine._finer = []
+            engine._replan_tols = []
         for stroke in random_blades(pos, np.random.default_rng(seed)):
             for tip, end in stroke:
                 engine.step(BladeSample(tip, end, True))
@@ -313,6 +313,47 @@ def test_finer_tolerances_scale_every_snap_and_nothing_else():
     for bad in (0.0, -0.5, 1.5, math.nan):
         with pytest.raises(ValueError, match="factor must be in"):
             tol.finer(bad)
+
+
+def test_scaled_tolerances_scale_each_snap_by_its_own_factor_and_keep_the_cap_under_a_thousandth():
+    tol = Tolerances.for_extent(0.12)
+    t = tol.scaled(1.1, 0.1, 0.5)
+    assert (t.snap_base, t.snap_cap, t.plane, t.snap_rel) == (
+        tol.snap_base * 1.1, tol.snap_cap * 1.1, tol.plane * 0.1, tol.snap_rel * 0.5)
+    assert (t.extent, t.motion) == (tol.extent, tol.motion)
+    assert t.snap_cap < 1e-3 * t.extent
+    with pytest.raises(ValueError, match="0.001 of the extent"):
+        tol.scaled(1.2, 1.0, 1.0)
+    for bad in ((0.0, 1.0, 1.0), (1.0, -1.0, 1.0), (1.0, 1.0, math.nan)):
+        with pytest.raises(ValueError, match="factors must be positive"):
+            tol.scaled(*bad)
+
+
+def test_a_step_no_finer_snap_mends_is_planned_with_a_finer_plane_snap():
+    """Random strokes on the shared bunny (seed 52, width 0): a step cuts an input face that earlier steps left
+    full of faces of about 1 degree, and every finer snap of FINER_SNAPS writes one under 1 degree there, which
+    stays to the end. A plane snap a tenth of the mesh's (OTHER_SNAPS) mends it; without OTHER_SNAPS the face
+    is left."""
+    from lacero_server.tear.engine import FINER_SNAPS
+
+    tm = trimesh.load(shared_model("bunny_3365.obj"), process=False)
+    pos, faces = np.asarray(tm.vertices, float), np.asarray(tm.faces)
+    found = {}
+    for other in (True, False):
+        engine = TearEngine(TissueMesh(pos, faces))
+        if not other:
+            engine._replan_tols = engine._replan_tols[:len(FINER_SNAPS)]
+        for stroke in random_blades(pos, np.random.default_rng(52)):
+            for tip, end in stroke:
+                engine.step(BladeSample(tip, end, True))
+            engine.end_stroke()
+        assert engine.defects == 0
+        found[other] = (new_slivers(engine.mesh, pos, faces), engine.slivers_left)
+        if other:
+            assert_valid(engine.mesh, pos, faces)
+            assert_original_vertices_unmoved(engine.mesh, pos)
+    assert found[True] == (0, 0)
+    assert found[False][0] >= 1 and found[False][1] >= 1
 
 
 def test_corner_normals_at_a_vertex_agree_after_random_strokes():

@@ -46,10 +46,19 @@ class Tolerances:
             motion=1.0e-6 * extent,
         )
 
+    def scaled(self, snap: float, plane: float, rel: float) -> "Tolerances":
+        """These tolerances with ``snap_base`` and ``snap_cap`` times ``snap``, ``plane`` times ``plane`` and
+        ``snap_rel`` times ``rel`` (all > 0); the snap cap must stay under 0.001 of the extent."""
+        if not (snap > 0.0 and plane > 0.0 and rel > 0.0):
+            raise ValueError(f"factors must be positive, got {snap!r}, {plane!r}, {rel!r}")
+        if not self.snap_cap * snap < 1e-3 * self.extent:
+            raise ValueError(f"a snap cap {snap!r} times {self.snap_cap!r} would reach 0.001 of the extent")
+        return replace(self, snap_base=self.snap_base * snap, snap_cap=self.snap_cap * snap,
+                       snap_rel=self.snap_rel * rel, plane=self.plane * plane)
+
     def finer(self, factor: float) -> "Tolerances":
         """These tolerances with every snap distance (``snap_base``, ``snap_rel``, ``snap_cap``, ``plane``) times
         ``factor`` (0 < factor <= 1): a tear step that would leave a sliver is planned again with these."""
         if not 0.0 < factor <= 1.0:
             raise ValueError(f"factor must be in (0, 1], got {factor!r}")
-        return replace(self, snap_base=self.snap_base * factor, snap_rel=self.snap_rel * factor,
-                       snap_cap=self.snap_cap * factor, plane=self.plane * factor)
+        return self.scaled(factor, factor, factor)

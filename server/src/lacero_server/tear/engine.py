@@ -43,6 +43,13 @@ log = logging.getLogger(__name__)
 #: would be planned thirteen times over.
 FINER_SNAPS = (0.7, 0.5, 0.35, 0.25, 0.125, 0.9, 0.8, 0.6, 0.42, 0.3, 0.18, 0.06)
 
+#: Where none of those mends a step, it is planned with each of these (snap distance, plane, relative snap)
+#: factors (see :meth:`Tolerances.scaled`): a plane snap a tenth of the mesh's, so that vertices near the plane
+#: no longer count as lying on it and the cut passes beside them, with the other snaps as they were (the relative
+#: one halved) or 1.1 times as far (still under 0.001 of the extent). On random strokes, where every finer snap
+#: left a face under 1 degree, these mend most (on the bunny and the creased box at width 0, on spot at 2 mm).
+OTHER_SNAPS = ((1.0, 0.1, 0.5), (1.1, 0.1, 1.0))
+
 
 @dataclass(frozen=True)
 class BladeSample:
@@ -84,8 +91,8 @@ class StepResult:
     lip_slots: np.ndarray = field(default_factory=lambda: _NO_LIPS[0])
     lip_dirs: np.ndarray = field(default_factory=lambda: _NO_LIPS[1])
     stroke: int = -1
-    #: the plane tolerance the step was planned with (the engine's, or a finer one: see FINER_SNAPS); a vertex
-    #: nearer the plane than this lies on it
+    #: the plane tolerance the step was planned with (the engine's, or another: see FINER_SNAPS and
+    #: OTHER_SNAPS); a vertex nearer the plane than this lies on it
     plane_tol: float = 0.0
     #: (tip0, end0, end1, tip1, normal) of the swept quad; plane and quad are made from it when first asked for
     #: (by the particle map, after the delta is out)
@@ -129,8 +136,9 @@ class TearEngine:
         self.width = float(width)
         self.record_lips = record_lips
         self.tol = tolerances or Tolerances.for_extent(mesh.extent())
-        self._finer = [self.tol.finer(f) for f in FINER_SNAPS]
-        #: steps planned again with finer snaps (see FINER_SNAPS), and of those, the steps that still add a face
+        #: the tolerances a step is planned again with, in turn (see FINER_SNAPS and OTHER_SNAPS)
+        self._replan_tols = [self.tol.finer(f) for f in FINER_SNAPS] + [self.tol.scaled(*f) for f in OTHER_SNAPS]
+        #: steps planned again with other snaps (see FINER_SNAPS), and of those, the steps that still add a face
         #: under 1 degree
         self.replanned = 0
         self.slivers_left = 0
@@ -206,7 +214,7 @@ class TearEngine:
         tol = self.tol
         slivers = self._info[PLAN_SLIVERS] > 0 and self._info[PLAN_NEW_SLIVERS] > 0
         if slivers or self._counts[kernels.N_DEFECTS] > 0:
-            tol = self._plan_finer(prev, sample, stroke, slivers)
+            tol = self._plan_again(prev, sample, stroke, slivers)
         stroke.prev = sample
         if self.width > 0:
             stroke.box_end, stroke.spare = stroke.spare, stroke.box_end
@@ -217,8 +225,9 @@ class TearEngine:
 
     # -- internals -------------------------------------------------------------------------------------------
 
-    def _plan_finer(self, prev: BladeSample, sample: BladeSample, stroke: _Stroke, slivers: bool) -> Tolerances:
-        """Plan the step again with finer snaps (:data:`FINER_SNAPS`) and keep the plan with the fewest chord walks
+    def _plan_again(self, prev: BladeSample, sample: BladeSample, stroke: _Stroke, slivers: bool) -> Tolerances:
+        """Plan the step again with other snaps (:data:`FINER_SNAPS`, then :data:`OTHER_SNAPS`) and keep the plan
+        with the fewest chord walks
         that gave up (defects), then the fewest faces under 1 degree added; called when the plan with the mesh's
         own tolerances has a defect, or (``slivers``) adds such a face, one of them new (cut from a face that was
         none). Stops at the first plan with no defect that (if ``slivers``) adds none. Returns the tolerances of
@@ -229,7 +238,7 @@ class TearEngine:
             return int(self._counts[kernels.N_DEFECTS]), int(self._info[PLAN_SLIVERS])
 
         best, best_tol, last = score(), None, None
-        for tol in self._finer:
+        for tol in self._replan_tols:
             self._plan(prev, sample, stroke, tol)
             last = tol
             s = score()
