@@ -1566,6 +1566,28 @@ def test_a_cap_takes_the_shred_that_hangs_by_it(held):
     assert cnt[0] == len(xy) and cnt[1] == len(tris)
 
 
+@pytest.mark.parametrize("height", [1.07, 1.15])
+def test_a_width_0_tear_shaves_a_cap_at_an_old_lip_within_a_thousandth_of_the_extent(height):
+    """Width 0 (no box; the cut's plane passes through X): the cap (A, B, X) lies between the cut, which ends at
+    X, and an older lip AB, with X ``height`` snap caps off AB (as on the creased box, seed 233: 1.07). The tear
+    shaves it within _SHAVE_REACH_0 = 1.11 snap caps, just under 0.001 of the extent, and keeps it beyond."""
+    from lacero_server.tear import kernels
+    cap = 1e-3
+    xy = dict(SHAVE_XY)
+    xy.update(B=(300.0, 0.0), C=(300.0, 6.0), X=(150.0, height))
+    loc, _, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt = \
+        planar_local_mesh(xy, [t for t, _ in SHAVE_TRIS], SHAVE_TRIS, cap, changed=())
+    lv_glob[:] = -1  # made by the step: every face at them is local
+    assert kernels._sin_min_angle(*lv_pos[lf_v[0]]) < kernels._SIN_1DEG
+    plane = np.array([[1.0, 0.0, 0.0, 150.0 * cap]])  # x = 150 snap caps, through X
+    kernels._shave_caps(np.zeros((1, 3)), np.zeros((1, 3), np.int32), np.zeros(0, np.int32), np.zeros(0, np.int32),
+                        lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, plane, np.zeros((0, 5)), 0,
+                        np.full(3, -1.0), np.full(3, 1.0), 3 * cap, kernels._SHAVE_REACH_0 * cap)
+    shaved = height < kernels._SHAVE_REACH_0
+    assert lf_alive[0] != shaved and lf_changed[0] == shaved
+    assert lf_alive[1:4].all() and not lf_changed[1:4].any()
+
+
 @pytest.mark.parametrize("case", ["apex beyond a snap cap", "long edge inside"])
 def test_a_cap_is_not_shaved_where_that_would_reach_too_far(case):
     cap = 1e-3

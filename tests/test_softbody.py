@@ -909,11 +909,12 @@ def test_set_params_refuses_a_new_range():
 
 
 def test_a_step_planned_with_finer_snaps_splits_particles_by_its_own_plane_tolerance():
-    """Random strokes over a sphere (seed 234, width 0; the tear tests' strokes): a step is planned again with
-    finer snaps, and a vertex beside it lies within the engine's plane tolerance of the step's plane but beyond
-    the tolerance that plan used, so the tear left it on one side. The particle map follows the plan's
-    tolerance, as its reference twin does given it; with the engine's tolerance, as before, the vertex stayed in
-    particles on both sides (3 against 1)."""
+    """Random strokes over a sphere (seed 604, width 0; the tear tests' strokes): a step is planned again with
+    other snaps, and vertices beside it lie within the engine's plane tolerance of the step's plane but beyond
+    the tolerance that plan used, so the tear left them on one side. The particle map follows the plan's
+    tolerance, as its reference twin does given it; with the engine's tolerance, as before, 4 vertices would
+    sit in other particles. (Seed 234 showed this until width-0 tears shaved caps at old lips: its step no
+    longer needs a second plan.)"""
     import copy
     import dataclasses
 
@@ -926,7 +927,7 @@ def test_a_step_planned_with_finer_snaps_splits_particles_by_its_own_plane_toler
     engine = TearEngine(mesh)
     soft = SoftBody(mesh)
     finer = differ = 0
-    for stroke in random_blades(pos, np.random.default_rng(234)):
+    for stroke in random_blades(pos, np.random.default_rng(604)):
         for tip, end in stroke:
             r = engine.step(BladeSample(tip, end, True))
             if r.record.is_empty:

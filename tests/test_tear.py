@@ -277,12 +277,15 @@ def strokes_with_finer_snaps_or_not(mesh_fn, seed, width):
 
 
 def test_a_step_that_would_leave_a_sliver_is_planned_again_with_finer_snaps():
-    """Random strokes over the thin plate (seed 41, width 0): one step's plan with the mesh's snaps writes a face
-    under 1 degree that stays to the end; planned again with finer snaps, it writes none, and nothing else is
-    lost. Without the second plan (an engine with no finer snaps to try), the face is left."""
+    """Random strokes over the shared bunny (seed 5, width 0): one step's plan with the mesh's snaps writes a
+    face under 1 degree that stays to the end; planned again with finer snaps, it writes none, and nothing else
+    is lost. Without the second plan (an engine with no other snaps to try), the face is left. (The thin plate
+    with seed 41 showed this until width-0 tears shaved caps at old lips, which mends its face in the first
+    plan; no generated mesh over seeds 0-299 shows it now.)"""
+    tm = trimesh.load(shared_model("bunny_3365.obj"), process=False)
+    pos, faces = np.asarray(tm.vertices, float), np.asarray(tm.faces)
     found = {}
-    pos, faces = thin_sheet()
-    for finer, engine in zip((True, False), strokes_with_finer_snaps_or_not(thin_sheet, 41, 0.0)):
+    for finer, engine in zip((True, False), strokes_with_finer_snaps_or_not(lambda: (pos, faces), 5, 0.0)):
         assert engine.defects == 0
         found[finer] = (new_slivers(engine.mesh, pos, faces), engine.replanned, engine.slivers_left)
         if finer:

@@ -3601,20 +3601,28 @@ def _loose(vertex_pos, face_vert, queried, lv_pos, lv_glob, lf_v, g, planes, box
     return True
 
 
+#: how far from the tissue's boundary a width-0 tear shaves a cap's apex (see _shave_caps), in snap caps: just
+#: under 0.001 of the mesh's extent, the farthest any snap may reach
+_SHAVE_REACH_0 = 1.11
+
+
 @njit(cache=True, nogil=True)
 def _shave_caps(vertex_pos, face_vert, queried, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, planes,
-                boxes, nboxes, lo, hi, near, snap_cap):
+                boxes, nboxes, lo, hi, near, reach):
     """Beside a gap, remove every cap under 1 degree whose long edge lies on the tissue's boundary and whose
-    apex lies within a snap cap of it: the gap takes the sliver, and the apex joins its edge. No flip can mend
-    such a cap (nothing lies across its long edge) and no point inside it can. Where the apex also lies on a
+    apex lies within ``reach`` (a snap cap) of it: the gap takes the sliver, and the apex joins its edge. No flip
+    can mend such a cap (nothing lies across its long edge) and no point inside it can. Where the apex also lies on a
     boundary (the gap's rim passing within a snap of an older hole's, or of the tissue's edge), taking the cap
     would leave two boundaries touching at it: the apex then gets one vertex per fan of faces left around it,
     at the same place, as a width-0 tear's lips do. An apex with faces the step does not see (an older vertex
     away from the gap) must have a closed fan (:func:`_closed_fan`): taking the cap opens it. A face across the
     cap's short edges must keep a neighbour, or have none at all once the cap goes: then it is a shred that hung
     by the cap (a strip between the gap and an older hole, narrower than a snap), and goes with it, as the ones
-    :func:`_remove_shreds` finds do. Returns 0, or FULL_VERTICES when no vertex was left for a fan (the
-    cap is kept then)."""
+    :func:`_remove_shreds` finds do. A width-0 tear shaves such caps too, within ``reach`` of the boundary
+    (:data:`_SHAVE_REACH_0` snap caps): a cut ending or passing that close beside an older lip leaves a cap no
+    flip or point mends, its apex within the farthest any snap may reach (0.001 of the extent); taking it joins
+    the apex to the lip, as a snap onto the lip's edge would. Returns 0, or FULL_VERTICES when no vertex was left
+    for a fan (the cap is kept then)."""
     start, vf = _vertex_faces(lf_v, lf_alive, cnt[0], cnt[1])
     fs = np.empty(0, np.int64)
     lab = np.empty(0, np.int64)
@@ -3632,7 +3640,7 @@ def _shave_caps(vertex_pos, face_vert, queried, cand, lv_pos, lv_glob, lf_v, lf_
         u = lf_v[f, (i + 1) % 3]
         w = lf_v[f, (i + 2) % 3]
         d, t = _point_segment_dist(_pt(lv_pos, x), _pt(lv_pos, u), _pt(lv_pos, w))
-        if d > snap_cap or t <= 0.0 or t >= 1.0:
+        if d > reach or t <= 0.0 or t >= 1.0:
             continue
         if _partner_at(lf_v, lf_alive, start, vf, u, w) >= 0 or not _none_beyond(
                 vertex_pos, face_vert, queried, lv_pos, lv_glob, u, w, planes, boxes, nboxes, lo, hi, near):
@@ -3754,16 +3762,10 @@ def _keep_faces_attached(lv_pos, lv_glob, lf_v, lf_alive, cnt, cut, ncut_box, pl
 
 
 @njit(cache=True, nogil=True)
-def _corner_outside(lf_bary, f, c):
-    """How far corner c of face f lies outside the face's root, in barycentric terms (<= 0: inside)."""
-    return max(-lf_bary[f, c, 0], max(-lf_bary[f, c, 1], -lf_bary[f, c, 2]))
-
-
-@njit(cache=True, nogil=True)
 def _holds_new(lf_v, lf_bary, lv_glob, f):
     """Whether face f's root holds each of its corners that the step made."""
     for c in range(3):
-        if lv_glob[lf_v[f, c]] < 0 and _corner_outside(lf_bary, f, c) > _BARY_IN:
+        if lv_glob[lf_v[f, c]] < 0 and _outside(lf_bary[f, c]) > _BARY_IN:
             return False
     return True
 
@@ -3798,7 +3800,7 @@ def _homes_first(lf_v, lf_bary, lv_glob, fs, n, nlv):
             ready = True
             for c in range(3):
                 x = lf_v[f, c]
-                if lv_glob[x] < 0 and not written[x] and _corner_outside(lf_bary, f, c) > _BARY_IN:
+                if lv_glob[x] < 0 and not written[x] and _outside(lf_bary[f, c]) > _BARY_IN:
                     ready = False
             if ready:
                 pick = i
@@ -3933,6 +3935,11 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
             return
         r = _split_fans(lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, cut, ncut_box[0], planes,
                         out_lip_v, out_lip_dir, nlip_box)
+        if r < 0:
+            counts[STATUS] = r
+            return
+        r = _shave_caps(vertex_pos, face_vert, queried, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt,
+                        planes, boxes, nboxes, lo, hi, near, _SHAVE_REACH_0 * snap_cap)
         if r < 0:
             counts[STATUS] = r
             return
