@@ -1433,6 +1433,10 @@ SHAVE_XY = {"A": (0.0, 0.0), "B": (12.0, 0.0), "X": (5.0, 0.1), "C": (12.0, 6.0)
 SHAVE_TRIS = [(("A", "B", "X"), 0), (("B", "C", "X"), 1), (("C", "D", "X"), 2), (("D", "A", "X"), 3)]
 
 
+#: _shave_caps' last arguments beside a gap: not fresh only, no lips
+NO_LIPS = (False, np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(1, np.int64))
+
+
 def shave(cap, xy=SHAVE_XY, tris=SHAVE_TRIS):
     from lacero_server.tear import kernels
     loc, roots, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt = \
@@ -1441,7 +1445,7 @@ def shave(cap, xy=SHAVE_XY, tris=SHAVE_TRIS):
     box = np.array([[0.0, 1.0, 0.0, -1.0 * cap, 1.0 * cap]])  # the gap's slab below AB (unused here)
     kernels._shave_caps(np.zeros((1, 3)), np.zeros((1, 3), np.int32), np.zeros(0, np.int32), np.zeros(0, np.int32),
                         lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, box[:, :4], box, 1, np.full(3, -1.0),
-                        np.full(3, 1.0), 3 * cap, cap)
+                        np.full(3, 1.0), 3 * cap, cap, *NO_LIPS)
     return loc, lv_pos, lf_v, lf_alive, lf_changed, cnt
 
 
@@ -1531,7 +1535,7 @@ def test_a_cap_whose_apex_has_faces_the_step_does_not_see_goes_only_where_its_fa
     assert not kernels._all_faces_local(lv_pos, lv_glob, loc["X"], box[:, :4], box, 1, np.full(3, -1.0),
                                         np.full(3, 1.0), 0.0)
     kernels._shave_caps(vertex_pos, face_vert, queried, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt,
-                        box[:, :4], box, 1, np.full(3, -1.0), np.full(3, 1.0), 0.0, cap)
+                        box[:, :4], box, 1, np.full(3, -1.0), np.full(3, 1.0), 0.0, cap, *NO_LIPS)
     assert lf_alive[0] != closed and lf_changed[0] == closed
     assert lf_alive[1:len(tris)].all() and not lf_changed[1:].any() and cnt[0] == len(SHAVE_XY)
 
@@ -1561,31 +1565,60 @@ def test_a_cap_takes_the_shred_that_hangs_by_it(held):
     assert not any(kernels._all_faces_local(lv_pos, lv_glob, loc[g], box[:, :4], box, 1, np.full(3, -1.0),
                                             np.full(3, 1.0), 0.0) for g in "ABC")
     kernels._shave_caps(vertex_pos, face_vert, queried, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt,
-                        box[:, :4], box, 1, np.full(3, -1.0), np.full(3, 1.0), 0.0, cap)
+                        box[:, :4], box, 1, np.full(3, -1.0), np.full(3, 1.0), 0.0, cap, *NO_LIPS)
     assert list(lf_alive[:3]) == [held, held, True] and list(lf_changed[:3]) == [not held, not held, False]
     assert cnt[0] == len(xy) and cnt[1] == len(tris)
 
 
-@pytest.mark.parametrize("height", [1.07, 1.15])
-def test_a_width_0_tear_shaves_a_cap_at_an_old_lip_within_a_thousandth_of_the_extent(height):
+@pytest.mark.parametrize("case", ["made here", "beyond a snap cap", "older apex", "cap not written", "lip"])
+def test_a_width_0_tear_shaves_only_a_cap_it_wrote_whose_apex_it_made_within_a_snap_cap(case):
     """Width 0 (no box; the cut's plane passes through X): the cap (A, B, X) lies between the cut, which ends at
-    X, and an older lip AB, with X ``height`` snap caps off AB (as on the creased box, seed 233: 1.07). The tear
-    shaves it within _SHAVE_REACH_0 = 1.11 snap caps, just under 0.001 of the extent, and keeps it beyond."""
+    X, and an older lip AB (as on the creased box, seed 233). The tear shaves it where X, a point the step made,
+    lies within a snap cap of AB and the step wrote the cap; not where X lies 1.05 snap caps off, nor where X is
+    an older vertex or the cap a face the step did not change (an input face on the tissue's edge, say). Where
+    X is a lip point and the shave splits it into two (the faces left at X form two fans, the cut's lips between
+    them), the new vertex is a lip point with X's direction."""
     from lacero_server.tear import kernels
     cap = 1e-3
     xy = dict(SHAVE_XY)
-    xy.update(B=(300.0, 0.0), C=(300.0, 6.0), X=(150.0, height))
+    xy.update(B=(300.0, 0.0), C=(300.0, 6.0), X=(150.0, 1.05 if case == "beyond a snap cap" else 0.95))
+    tris = SHAVE_TRIS
+    if case == "lip":  # X on the cut too: the cut's two lips end at X, from E (one per side)
+        xy.update(E=(150.0, 6.0), F=(150.0, 6.0))
+        tris = [SHAVE_TRIS[0], (("B", "C", "X"), 1), (("C", "E", "X"), 2), (("F", "D", "X"), 2),
+                (("D", "A", "X"), 3)]
     loc, _, lv_pos, lv_glob, lf_v, lf_alive, lf_root, lf_tag, lf_bary, lf_changed, cnt = \
-        planar_local_mesh(xy, [t for t, _ in SHAVE_TRIS], SHAVE_TRIS, cap, changed=())
+        planar_local_mesh(xy, [t for t, _ in tris], tris, cap, changed=() if case == "cap not written" else (0,))
     lv_glob[:] = -1  # made by the step: every face at them is local
+    if case == "older apex":
+        lv_glob[loc["X"]] = 7
     assert kernels._sin_min_angle(*lv_pos[lf_v[0]]) < kernels._SIN_1DEG
     plane = np.array([[1.0, 0.0, 0.0, 150.0 * cap]])  # x = 150 snap caps, through X
+    lip_v = np.full(8, -1, np.int64)
+    lip_dir = np.zeros((8, 3))
+    nlip = np.zeros(1, np.int64)
+    if case == "lip":
+        lip_v[:3] = loc["X"], loc["E"], loc["F"]
+        lip_dir[:3] = (1.0, 0.0, 0.0), (1.0, 0.0, 0.0), (-1.0, 0.0, 0.0)
+        nlip[0] = 3
+    everywhere = np.full(3, -1.0), np.full(3, 1.0)
+    if case == "older apex":
+        everywhere = np.full(3, -1.0), np.full(3, -0.5)  # X outside the query box: its faces are not all local
     kernels._shave_caps(np.zeros((1, 3)), np.zeros((1, 3), np.int32), np.zeros(0, np.int32), np.zeros(0, np.int32),
-                        lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, plane, np.zeros((0, 5)), 0,
-                        np.full(3, -1.0), np.full(3, 1.0), 3 * cap, kernels._SHAVE_REACH_0 * cap)
-    shaved = height < kernels._SHAVE_REACH_0
-    assert lf_alive[0] != shaved and lf_changed[0] == shaved
-    assert lf_alive[1:4].all() and not lf_changed[1:4].any()
+                        lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, plane, np.zeros((0, 5)), 0, *everywhere,
+                        3 * cap, cap, True, lip_v, lip_dir, nlip)
+    shaved = case in ("made here", "lip")
+    assert lf_alive[0] != shaved and (lf_changed[0] == shaved or case != "cap not written")
+    left = np.flatnonzero(lf_alive[:cnt[1]])
+    assert len(left) == len(tris) - shaved
+    assert set(manifold_fans(lf_v, left).values()) == {1}
+    if case == "lip":
+        y = cnt[0] - 1  # X's fans: (B, C, X) with (C, E, X), and (F, D, X) with (D, A, X)
+        assert y == len(xy) and nlip[0] == 4 and lip_v[3] == y
+        np.testing.assert_array_equal(lv_pos[y], lv_pos[loc["X"]])
+        np.testing.assert_array_equal(lip_dir[3], lip_dir[list(lip_v[:3]).index(loc["X"])])
+    else:
+        assert cnt[0] == len(xy) and nlip[0] == 0
 
 
 @pytest.mark.parametrize("case", ["apex beyond a snap cap", "long edge inside"])

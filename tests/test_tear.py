@@ -327,9 +327,21 @@ def test_scaled_tolerances_scale_each_snap_by_its_own_factor_and_keep_the_cap_un
     assert t.snap_cap < 1e-3 * t.extent
     with pytest.raises(ValueError, match="0.001 of the extent"):
         tol.scaled(1.2, 1.0, 1.0)
-    for bad in ((0.0, 1.0, 1.0), (1.0, -1.0, 1.0), (1.0, 1.0, math.nan)):
-        with pytest.raises(ValueError, match="factors must be positive"):
+    for bad in ((0.0, 1.0, 1.0), (1.0, -1.0, 1.0), (1.0, 1.0, math.nan), (1.0, math.inf, 1.0)):
+        with pytest.raises(ValueError, match="factors must be positive and finite"):
             tol.scaled(*bad)
+
+
+def test_an_engine_with_a_snap_cap_near_the_limit_plans_again_under_it():
+    """Custom tolerances whose snap cap is 0.00095 of the extent (allowed): the engine's other plans, one of
+    them 1.1 times as far for the mesh's own snaps, keep their caps under 0.001 of the extent."""
+    from dataclasses import replace
+
+    pos, faces = icosphere(2, 0.05)
+    tol = Tolerances.for_extent(0.1)
+    engine = TearEngine(TissueMesh(pos, faces), tolerances=replace(tol, snap_cap=0.95e-3 * tol.extent))
+    caps = [t.snap_cap for t in engine._replan_tols]
+    assert max(caps) < 1e-3 * tol.extent and max(caps) > engine.tol.snap_cap
 
 
 def test_a_step_no_finer_snap_mends_is_planned_with_a_finer_plane_snap():

@@ -7,6 +7,7 @@ stays below 0.001 of that extent, as the tear contract promises.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 #: The snap distance never exceeds this fraction of the mesh's largest extent.
@@ -49,8 +50,8 @@ class Tolerances:
     def scaled(self, snap: float, plane: float, rel: float) -> "Tolerances":
         """These tolerances with ``snap_base`` and ``snap_cap`` times ``snap``, ``plane`` times ``plane`` and
         ``snap_rel`` times ``rel`` (all > 0); the snap cap must stay under 0.001 of the extent."""
-        if not (snap > 0.0 and plane > 0.0 and rel > 0.0):
-            raise ValueError(f"factors must be positive, got {snap!r}, {plane!r}, {rel!r}")
+        if not all(0.0 < f < math.inf for f in (snap, plane, rel)):
+            raise ValueError(f"factors must be positive and finite, got {snap!r}, {plane!r}, {rel!r}")
         if not self.snap_cap * snap < 1e-3 * self.extent:
             raise ValueError(f"a snap cap {snap!r} times {self.snap_cap!r} would reach 0.001 of the extent")
         return replace(self, snap_base=self.snap_base * snap, snap_cap=self.snap_cap * snap,

@@ -46,7 +46,7 @@ FINER_SNAPS = (0.7, 0.5, 0.35, 0.25, 0.125, 0.9, 0.8, 0.6, 0.42, 0.3, 0.18, 0.06
 #: Where none of those mends a step, it is planned with each of these (snap distance, plane, relative snap)
 #: factors (see :meth:`Tolerances.scaled`): a plane snap a tenth of the mesh's, so that vertices near the plane
 #: no longer count as lying on it and the cut passes beside them, with the other snaps as they were (the relative
-#: one halved) or 1.1 times as far (still under 0.001 of the extent). On random strokes, where every finer snap
+#: one halved) or 1.1 times as far (but under 0.001 of the extent). On random strokes, where every finer snap
 #: left a face under 1 degree, these mend most (on the bunny and the creased box at width 0, on spot at 2 mm).
 OTHER_SNAPS = ((1.0, 0.1, 0.5), (1.1, 0.1, 1.0))
 
@@ -137,7 +137,9 @@ class TearEngine:
         self.record_lips = record_lips
         self.tol = tolerances or Tolerances.for_extent(mesh.extent())
         #: the tolerances a step is planned again with, in turn (see FINER_SNAPS and OTHER_SNAPS)
-        self._replan_tols = [self.tol.finer(f) for f in FINER_SNAPS] + [self.tol.scaled(*f) for f in OTHER_SNAPS]
+        top = 0.999e-3 * self.tol.extent / self.tol.snap_cap  # the snap cap stays under 0.001 of the extent
+        self._replan_tols = [self.tol.finer(f) for f in FINER_SNAPS] + [
+            self.tol.scaled(min(snap, top), plane, rel) for snap, plane, rel in OTHER_SNAPS]
         #: steps planned again with other snaps (see FINER_SNAPS), and of those, the steps that still add a face
         #: under 1 degree
         self.replanned = 0
@@ -230,23 +232,25 @@ class TearEngine:
         with the fewest chord walks
         that gave up (defects), then the fewest faces under 1 degree added; called when the plan with the mesh's
         own tolerances has a defect, or (``slivers``) adds such a face, one of them new (cut from a face that was
-        none). Stops at the first plan with no defect that (if ``slivers``) adds none. Returns the tolerances of
-        the plan kept."""
+        none). Stops at the first plan with no defect that adds no such face (if ``slivers``) or no more than the
+        first plan (if not). Returns the tolerances of the plan kept."""
         self.replanned += 1
 
         def score():
             return int(self._counts[kernels.N_DEFECTS]), int(self._info[PLAN_SLIVERS])
 
         best, best_tol, last = score(), None, None
+        # planned again for a defect alone, a plan may add no more faces under 1 degree than the first did
+        enough = 0 if slivers else max(best[1], 0)
         for tol in self._replan_tols:
             self._plan(prev, sample, stroke, tol)
             last = tol
             s = score()
             if s < best:
                 best, best_tol = s, tol
-            if s[0] == 0 and (s[1] <= 0 or not slivers):
+            if s[0] == 0 and s[1] <= enough:
                 break
-        if slivers and best[1] > 0:
+        if best[1] > enough:
             self.slivers_left += 1
         if last is not best_tol:  # the buffers hold the last plan: make the best one again
             self._plan(prev, sample, stroke, best_tol)

@@ -3601,14 +3601,9 @@ def _loose(vertex_pos, face_vert, queried, lv_pos, lv_glob, lf_v, g, planes, box
     return True
 
 
-#: how far from the tissue's boundary a width-0 tear shaves a cap's apex (see _shave_caps), in snap caps: just
-#: under 0.001 of the mesh's extent, the farthest any snap may reach
-_SHAVE_REACH_0 = 1.11
-
-
 @njit(cache=True, nogil=True)
 def _shave_caps(vertex_pos, face_vert, queried, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, planes,
-                boxes, nboxes, lo, hi, near, reach):
+                boxes, nboxes, lo, hi, near, reach, fresh_only, lip_v, lip_dir, nlip_box):
     """Beside a gap, remove every cap under 1 degree whose long edge lies on the tissue's boundary and whose
     apex lies within ``reach`` (a snap cap) of it: the gap takes the sliver, and the apex joins its edge. No flip
     can mend such a cap (nothing lies across its long edge) and no point inside it can. Where the apex also lies on a
@@ -3618,11 +3613,13 @@ def _shave_caps(vertex_pos, face_vert, queried, cand, lv_pos, lv_glob, lf_v, lf_
     away from the gap) must have a closed fan (:func:`_closed_fan`): taking the cap opens it. A face across the
     cap's short edges must keep a neighbour, or have none at all once the cap goes: then it is a shred that hung
     by the cap (a strip between the gap and an older hole, narrower than a snap), and goes with it, as the ones
-    :func:`_remove_shreds` finds do. A width-0 tear shaves such caps too, within ``reach`` of the boundary
-    (:data:`_SHAVE_REACH_0` snap caps): a cut ending or passing that close beside an older lip leaves a cap no
-    flip or point mends, its apex within the farthest any snap may reach (0.001 of the extent); taking it joins
-    the apex to the lip, as a snap onto the lip's edge would. Returns 0, or FULL_VERTICES when no vertex was left
-    for a fan (the cap is kept then)."""
+    :func:`_remove_shreds` finds do.
+
+    A width-0 tear (``fresh_only``) shaves such caps too, but only a cap the step wrote whose apex is a point the
+    step made: where its cut ends or runs within a snap cap of the tissue's boundary (an older lip, say), the cap
+    between is one no flip or point mends, and taking it joins the apex to the boundary, as a snap onto that edge
+    would. A vertex the fan split adds for a lip point (one of ``lip_v[:nlip_box[0]]``) is a lip point too, with
+    the same direction. Returns 0, or FULL_VERTICES when no vertex was left for a fan (the cap is kept then)."""
     start, vf = _vertex_faces(lf_v, lf_alive, cnt[0], cnt[1])
     fs = np.empty(0, np.int64)
     lab = np.empty(0, np.int64)
@@ -3639,6 +3636,8 @@ def _shave_caps(vertex_pos, face_vert, queried, cand, lv_pos, lv_glob, lf_v, lf_
         x = lf_v[f, i]
         u = lf_v[f, (i + 1) % 3]
         w = lf_v[f, (i + 2) % 3]
+        if fresh_only and (lv_glob[x] >= 0 or not lf_changed[f]):
+            continue
         d, t = _point_segment_dist(_pt(lv_pos, x), _pt(lv_pos, u), _pt(lv_pos, w))
         if d > reach or t <= 0.0 or t >= 1.0:
             continue
@@ -3684,12 +3683,21 @@ def _shave_caps(vertex_pos, face_vert, queried, cand, lv_pos, lv_glob, lf_v, lf_
         lf_changed[f] = True
         for k in range(nshred):
             lf_changed[shreds[k]] = True
+        lip = -1
+        for k in range(nlip_box[0]):
+            if lip_v[k] == x:
+                lip = k
         for k in range(1, nfan):
             y = _new_vertex(lv_pos, lv_glob, cnt, lv_pos[x])
             for j in range(n):
                 if lab[j] == k:
                     lf_v[fs[j], _corner_of(lf_v, fs[j], x)] = y
                     lf_changed[fs[j]] = True
+            if lip >= 0 and nlip_box[0] < lip_v.shape[0]:
+                lip_v[nlip_box[0]] = y
+                for m in range(3):
+                    lip_dir[nlip_box[0], m] = lip_dir[lip, m]
+                nlip_box[0] += 1
         if nfan > 1:  # the faces at x changed
             start, vf = _vertex_faces(lf_v, lf_alive, cnt[0], cnt[1])
     return 0
@@ -3939,7 +3947,7 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
             counts[STATUS] = r
             return
         r = _shave_caps(vertex_pos, face_vert, queried, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt,
-                        planes, boxes, nboxes, lo, hi, near, _SHAVE_REACH_0 * snap_cap)
+                        planes, boxes, nboxes, lo, hi, near, snap_cap, True, out_lip_v, out_lip_dir, nlip_box)
         if r < 0:
             counts[STATUS] = r
             return
@@ -3982,7 +3990,7 @@ def plan_step(vertex_pos, face_vert, cand, planes, cons, ncons, boxes, box_cons,
             counts[STATUS] = r
             return
         r = _shave_caps(vertex_pos, face_vert, queried, cand, lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt,
-                        planes, boxes, nboxes, lo, hi, near, snap_cap)
+                        planes, boxes, nboxes, lo, hi, near, snap_cap, False, out_lip_v, out_lip_dir, nlip_box)
         if r < 0:
             counts[STATUS] = r
             return
