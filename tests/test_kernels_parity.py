@@ -1570,20 +1570,21 @@ def test_a_cap_takes_the_shred_that_hangs_by_it(held):
     assert cnt[0] == len(xy) and cnt[1] == len(tris)
 
 
-@pytest.mark.parametrize("case", ["made here", "beyond a snap cap", "older apex", "cap not written", "lip"])
+@pytest.mark.parametrize("case", ["made here", "beyond a snap cap", "older apex", "cap not written", "lip", "tip"])
 def test_a_width_0_tear_shaves_only_a_cap_it_wrote_whose_apex_it_made_within_a_snap_cap(case):
     """Width 0 (no box; the cut's plane passes through X): the cap (A, B, X) lies between the cut, which ends at
     X, and an older lip AB (as on the creased box, seed 233). The tear shaves it where X, a point the step made,
     lies within a snap cap of AB and the step wrote the cap; not where X lies 1.05 snap caps off, nor where X is
     an older vertex or the cap a face the step did not change (an input face on the tissue's edge, say). Where
     X is a lip point and the shave splits it into two (the faces left at X form two fans, the cut's lips between
-    them), the new vertex is a lip point with X's direction."""
+    them), the new vertex is a lip point with X's direction; where X is the cut's tip, no lip point ("tip"), X and
+    the new vertex both become lip points, each directed away from the other's side of the plane."""
     from lacero_server.tear import kernels
     cap = 1e-3
     xy = dict(SHAVE_XY)
     xy.update(B=(300.0, 0.0), C=(300.0, 6.0), X=(150.0, 1.05 if case == "beyond a snap cap" else 0.95))
     tris = SHAVE_TRIS
-    if case == "lip":  # X on the cut too: the cut's two lips end at X, from E (one per side)
+    if case in ("lip", "tip"):  # X on the cut too: the cut's two lips end at X, from E and F (one per side)
         xy.update(E=(150.0, 6.0), F=(150.0, 6.0))
         tris = [SHAVE_TRIS[0], (("B", "C", "X"), 1), (("C", "E", "X"), 2), (("F", "D", "X"), 2),
                 (("D", "A", "X"), 3)]
@@ -1607,7 +1608,7 @@ def test_a_width_0_tear_shaves_only_a_cap_it_wrote_whose_apex_it_made_within_a_s
     kernels._shave_caps(np.zeros((1, 3)), np.zeros((1, 3), np.int32), np.zeros(0, np.int32), np.zeros(0, np.int32),
                         lv_pos, lv_glob, lf_v, lf_alive, lf_changed, cnt, plane, np.zeros((0, 5)), 0, *everywhere,
                         3 * cap, cap, True, lip_v, lip_dir, nlip)
-    shaved = case in ("made here", "lip")
+    shaved = case in ("made here", "lip", "tip")
     assert lf_alive[0] != shaved and (lf_changed[0] == shaved or case != "cap not written")
     left = np.flatnonzero(lf_alive[:cnt[1]])
     assert len(left) == len(tris) - shaved
@@ -1617,6 +1618,14 @@ def test_a_width_0_tear_shaves_only_a_cap_it_wrote_whose_apex_it_made_within_a_s
         assert y == len(xy) and nlip[0] == 4 and lip_v[3] == y
         np.testing.assert_array_equal(lv_pos[y], lv_pos[loc["X"]])
         np.testing.assert_array_equal(lip_dir[3], lip_dir[list(lip_v[:3]).index(loc["X"])])
+    elif case == "tip":
+        y = cnt[0] - 1
+        assert y == len(xy) and nlip[0] == 2 and set(lip_v[:2]) == {loc["X"], y}
+        for v, d in zip(lip_v[:2], lip_dir[:2]):
+            fan = [f for f in left if v in lf_v[f]]
+            side = np.sign(sum(lv_pos[lf_v[f], 0].sum() - 3 * 150.0 * cap for f in fan))
+            np.testing.assert_array_equal(d, (side, 0.0, 0.0))
+        assert lip_dir[0, 0] == -lip_dir[1, 0]
     else:
         assert cnt[0] == len(xy) and nlip[0] == 0
 

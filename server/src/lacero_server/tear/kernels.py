@@ -3619,7 +3619,9 @@ def _shave_caps(vertex_pos, face_vert, queried, cand, lv_pos, lv_glob, lf_v, lf_
     step made: where its cut ends or runs within a snap cap of the tissue's boundary (an older lip, say), the cap
     between is one no flip or point mends, and taking it joins the apex to the boundary, as a snap onto that edge
     would. A vertex the fan split adds for a lip point (one of ``lip_v[:nlip_box[0]]``) is a lip point too, with
-    the same direction. Returns 0, or FULL_VERTICES when no vertex was left for a fan (the cap is kept then)."""
+    the same direction; where the apex is no lip point (the cut's tip), the apex and its copies become lip points,
+    each directed away from the side of the cut's plane that its fan does not lie on. Returns 0, or FULL_VERTICES
+    when no vertex was left for a fan (the cap is kept then)."""
     start, vf = _vertex_faces(lf_v, lf_alive, cnt[0], cnt[1])
     fs = np.empty(0, np.int64)
     lab = np.empty(0, np.int64)
@@ -3687,17 +3689,38 @@ def _shave_caps(vertex_pos, face_vert, queried, cand, lv_pos, lv_glob, lf_v, lf_
         for k in range(nlip_box[0]):
             if lip_v[k] == x:
                 lip = k
-        for k in range(1, nfan):
-            y = _new_vertex(lv_pos, lv_glob, cnt, lv_pos[x])
-            for j in range(n):
-                if lab[j] == k:
-                    lf_v[fs[j], _corner_of(lf_v, fs[j], x)] = y
-                    lf_changed[fs[j]] = True
-            if lip >= 0 and nlip_box[0] < lip_v.shape[0]:
-                lip_v[nlip_box[0]] = y
-                for m in range(3):
-                    lip_dir[nlip_box[0], m] = lip_dir[lip, m]
-                nlip_box[0] += 1
+        # at width 0, the fans of an apex that is no lip point (the cut's tip, say) lie on the two sides of the
+        # cut's plane through it: each copy is a lip point, away from the other side
+        side = fresh_only and lip < 0 and nfan > 1 and planes.shape[0] > 0
+        pl = 0
+        if side:
+            for p in range(1, planes.shape[0]):
+                if abs(_dot(planes[p], lv_pos[x]) - planes[p, 3]) < abs(_dot(planes[pl], lv_pos[x]) - planes[pl, 3]):
+                    pl = p
+        for k in range(nfan):
+            y = x
+            if k > 0:
+                y = _new_vertex(lv_pos, lv_glob, cnt, lv_pos[x])
+                for j in range(n):
+                    if lab[j] == k:
+                        lf_v[fs[j], _corner_of(lf_v, fs[j], x)] = y
+                        lf_changed[fs[j]] = True
+            if nlip_box[0] >= lip_v.shape[0] or not (side or (lip >= 0 and k > 0)):
+                continue
+            sign = 1.0
+            if side:  # the fan's side: where its faces' other corners lie, on the whole
+                sd = 0.0
+                for j in range(n):
+                    if lab[j] == k:
+                        for c in range(3):
+                            sd += _dot(planes[pl], lv_pos[lf_v[fs[j], c]]) - planes[pl, 3]
+                if sd == 0.0:
+                    continue
+                sign = 1.0 if sd > 0.0 else -1.0
+            lip_v[nlip_box[0]] = y
+            for m in range(3):
+                lip_dir[nlip_box[0], m] = sign * planes[pl, m] if side else lip_dir[lip, m]
+            nlip_box[0] += 1
         if nfan > 1:  # the faces at x changed
             start, vf = _vertex_faces(lf_v, lf_alive, cnt[0], cnt[1])
     return 0
