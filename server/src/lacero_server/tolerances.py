@@ -62,4 +62,5 @@ class Tolerances:
         ``factor`` (0 < factor <= 1): a tear step that would leave a sliver is planned again with these."""
         if not 0.0 < factor <= 1.0:
             raise ValueError(f"factor must be in (0, 1], got {factor!r}")
-        return self.scaled(factor, factor, factor)
+        return replace(self, snap_base=self.snap_base * factor, snap_rel=self.snap_rel * factor,
+                       snap_cap=self.snap_cap * factor, plane=self.plane * factor)
