@@ -231,8 +231,8 @@ class TearEngine:
         """Plan the step again with other snaps (:data:`FINER_SNAPS`, then :data:`OTHER_SNAPS`) and keep the plan
         with the fewest chord walks that gave up (defects), then the fewest faces under 1 degree added; called
         when the plan with the mesh's own tolerances has a defect, or (``slivers``) adds such a face, one of them
-        new (cut from a face that was none). Stops at the first plan with no defect that adds no such face (if ``slivers``) or no more than the
-        first plan (if not). Returns the tolerances of the plan kept."""
+        new (cut from a face that was none). Stops at the first plan with no defect that adds no such face (if
+        ``slivers``) or no more than the first plan (if not). Returns the tolerances of the plan kept."""
         self.replanned += 1
 
         def score():
