@@ -145,11 +145,12 @@ def run(pos, faces, rng, width, base_engine=None) -> dict:
                 worse += n > nb
         engine.end_stroke()
     m = engine.mesh
-    extra = sliver_count(m.vertex_pos, m.face_vert[m.alive_faces()]) - sliver_count(pos, faces)
+    live = m.face_vert[m.alive_faces()]
+    extra = sliver_count(m.vertex_pos, live) - sliver_count(pos, faces)
     out = {"steps": steps, "slivers_written": here, "left_in_output": max(extra, 0),
            "runs_left_with_any": int(extra > 0), "planned_again": engine.replanned,
            "planned_again_still_adding": engine.slivers_left, "defects": engine.defects,
-           "faces_afloat": max(isolated_face_count(m.face_vert[m.alive_faces()]) - isolated_face_count(faces), 0)}
+           "faces_afloat": max(isolated_face_count(live) - isolated_face_count(faces), 0)}
     if base_engine is not None:
         out.update(base_slivers_written=base, steps_differing=differ, steps_worse=worse)
     return out, listed

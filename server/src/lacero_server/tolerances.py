@@ -12,6 +12,8 @@ from dataclasses import dataclass, replace
 
 #: The snap distance never exceeds this fraction of the mesh's largest extent.
 SNAP_CAP_FRACTION = 9.0e-4
+#: The tear contract's bound: no snap reaches this fraction of the extent.
+SNAP_LIMIT_FRACTION = 1.0e-3
 
 
 @dataclass(frozen=True)
@@ -52,10 +54,14 @@ class Tolerances:
         ``snap_rel`` times ``rel`` (all > 0); the snap cap must stay under 0.001 of the extent."""
         if not all(0.0 < f < math.inf for f in (snap, plane, rel)):
             raise ValueError(f"factors must be positive and finite, got {snap!r}, {plane!r}, {rel!r}")
-        if not self.snap_cap * snap < 1e-3 * self.extent:
+        if not self.snap_cap * snap < SNAP_LIMIT_FRACTION * self.extent:
             raise ValueError(f"a snap cap {snap!r} times {self.snap_cap!r} would reach 0.001 of the extent")
         return replace(self, snap_base=self.snap_base * snap, snap_cap=self.snap_cap * snap,
                        snap_rel=self.snap_rel * rel, plane=self.plane * plane)
+
+    def widest_snap_factor(self) -> float:
+        """The largest ``snap`` factor :meth:`scaled` is given here: 0.999 of the way to the contract's bound."""
+        return 0.999 * SNAP_LIMIT_FRACTION * self.extent / self.snap_cap
 
     def finer(self, factor: float) -> "Tolerances":
         """These tolerances with every snap distance (``snap_base``, ``snap_rel``, ``snap_cap``, ``plane``) times

@@ -137,7 +137,7 @@ class TearEngine:
         self.record_lips = record_lips
         self.tol = tolerances or Tolerances.for_extent(mesh.extent())
         #: the tolerances a step is planned again with, in turn (see FINER_SNAPS and OTHER_SNAPS)
-        top = 0.999e-3 * self.tol.extent / self.tol.snap_cap  # the snap cap stays under 0.001 of the extent
+        top = self.tol.widest_snap_factor()
         self._replan_tols = [self.tol.finer(f) for f in FINER_SNAPS] + [
             self.tol.scaled(min(snap, top), plane, rel) for snap, plane, rel in OTHER_SNAPS]
         #: steps planned again with other snaps (see FINER_SNAPS), and of those, the steps that still add a face
